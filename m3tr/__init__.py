@@ -1,0 +1,1 @@
+"""m3tr: HD map completion benchmark and model toolkit."""

@@ -1,0 +1,48 @@
+"""The ``m3tr`` user command.
+
+Subcommands (each implemented in the library package it belongs to):
+
+* ``m3tr show``      render one sample (cameras + BEV map) as PNG  (``m3tr.viz``)
+* ``m3tr evaluate``  mAP / mAP^C of a prediction table              (``m3tr.evaluation.cli``)
+* ``m3tr profile``   print a profile's overrides as ``-S`` arguments for ``dvc exp run``
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+#: subcommand -> (module, help). Each module provides ``add_arguments(parser)`` and ``run(args) -> int``.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "show": ("m3tr.viz", "render one sample (camera images and BEV map) as PNG"),
+    "evaluate": ("m3tr.evaluation.cli", "compute mAP and prior-aware mAP^C of a prediction table"),
+    "profile": ("m3tr.profiles", "print the dvc exp run -S overrides of a profile"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="m3tr", description="HD map completion benchmark toolkit")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    modules = {}
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        sp = sub.add_parser(name, help=help_text)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            continue
+        module.add_arguments(sp)
+        modules[name] = module
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.command not in modules:
+        parser.error(f"subcommand {args.command!r} is not available in this installation")
+    return int(modules[args.command].run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

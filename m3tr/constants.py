@@ -1,0 +1,67 @@
+"""Names shared by every part of m3tr: element classes, map-prior scenarios, splits.
+
+The order of ``CLASSES`` is the class index used everywhere (labels, model heads,
+evaluation tables).
+"""
+
+from __future__ import annotations
+
+from enum import unique, Enum
+
+
+@unique
+class MapClass(str, Enum):
+    """The five vector-map element classes of the M3TR benchmark."""
+
+    DIVIDER_DASHED = "divider_dashed"
+    DIVIDER_SOLID = "divider_solid"
+    BOUNDARY = "boundary"
+    CENTERLINE = "centerline"
+    PED_CROSSING = "ped_crossing"
+
+
+CLASSES: tuple[str, ...] = tuple(c.value for c in MapClass)
+CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+DIVIDER_CLASSES: tuple[str, ...] = (MapClass.DIVIDER_DASHED.value, MapClass.DIVIDER_SOLID.value)
+
+
+@unique
+class Scenario(str, Enum):
+    """Map-prior scenarios: which ground-truth elements the prior keeps."""
+
+    EGO_LANE_MASKED = "ego_lane_masked"
+    EGO_ROAD_MASKED = "ego_road_masked"
+    BOUNDARIES_ONLY = "boundaries_only"
+    CENTERLINES_ONLY = "centerlines_only"
+    NO_PRIOR = "no_prior"
+    NO_CENTERLINES = "no_centerlines"
+    NO_PED_CROSSINGS = "no_ped_crossings"
+    NO_BOUNDARIES = "no_boundaries"
+    NO_DIVIDERS = "no_dividers"
+
+
+SCENARIOS: tuple[str, ...] = tuple(s.value for s in Scenario)
+#: Scenarios that need the ego lanelet; only datasets with lane topology (AV2-style) have them.
+EGO_SCENARIOS: tuple[str, ...] = (Scenario.EGO_LANE_MASKED.value, Scenario.EGO_ROAD_MASKED.value)
+#: The 7 scenarios of nuScenes-style datasets.
+CLASS_SCENARIOS: tuple[str, ...] = tuple(s for s in SCENARIOS if s not in EGO_SCENARIOS)
+
+SPLITS: tuple[str, ...] = ("train", "val", "test")
+
+
+def check_scenarios(names, where: str) -> list[str]:
+    """Return ``names`` as a list, raising ``ValueError`` naming ``where`` on an unknown one."""
+    names = list(names)
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown:
+        raise ValueError(f"{where}: unknown scenario(s) {unknown}; known: {list(SCENARIOS)}")
+    return names
+
+
+def check_classes(names, where: str) -> list[str]:
+    """Return ``names`` as a list, raising ``ValueError`` naming ``where`` on an unknown one."""
+    names = list(names)
+    unknown = [n for n in names if n not in CLASSES]
+    if unknown:
+        raise ValueError(f"{where}: unknown class(es) {unknown}; known: {list(CLASSES)}")
+    return names

@@ -1,0 +1,197 @@
+"""The tables passed between stages: their Parquet schemas, written down once and checked on read.
+
+| table | one row per | produced by |
+|---|---|---|
+| ``samples`` | sample (keyframe) | ``convert_labels`` |
+| ``instances`` | ground-truth map element of a sample | ``convert_labels`` |
+| ``log_splits`` | log | ``split`` |
+| ``sample_splits`` | sample | ``split`` |
+| ``scenarios`` | sample x scenario x instance | ``scenarios`` |
+| ``scenario_samples`` | sample x scenario | ``scenarios`` |
+| ``predictions`` | predicted element | ``predict`` (or any user's model) |
+
+Conventions:
+
+* Points are ``[x, y, z]`` float32 metres in the sample's ego frame (x forward, y left,
+  z up; for nuScenes-style data the lidar frame, as in MapTRv2). 2D datasets store z = 0.
+* ``cls`` is one of :data:`m3tr.constants.CLASSES`; ``scenario`` one of
+  :data:`m3tr.constants.SCENARIOS`.
+* ``instance_id`` is unique within its sample (``(sample_id, instance_id)`` is the key).
+* Sensor paths in ``samples`` are relative to the sample's ``dataset_root``.
+* ``city_from_ego`` is the 4x4 SE(3) pose, row-major, 16 float64 values.
+* ``scenarios`` has rows only for defined (sample, scenario) pairs of samples with at
+  least one instance; ``scenario_samples`` has one row per (sample, scenario) for every
+  sample, with ``defined = False`` where the scenario cannot be built (e.g. no ego
+  lanelet matched): such pairs are excluded from training and evaluation.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from m3tr.constants import CLASSES, SCENARIOS, SPLITS
+from m3tr.io import atomic_path
+
+POINT_TYPE = pa.list_(pa.float32(), 3)
+POINTS_TYPE = pa.list_(POINT_TYPE)
+ID_LIST_TYPE = pa.list_(pa.int64())
+
+SAMPLES = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("log_id", pa.string()),
+        ("city", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("city_from_ego", pa.list_(pa.float64(), 16)),
+        ("original_split", pa.string()),
+        ("dataset_root", pa.string()),
+        ("lidar_path", pa.string()),
+        ("camera_names", pa.list_(pa.string())),
+        ("camera_paths", pa.list_(pa.string())),
+        ("ego_lanelet_id", pa.int64()),  # null where no lanelet matched the ego
+        ("ego_lane_lanelet_ids", ID_LIST_TYPE),
+        ("ego_road_lanelet_ids", ID_LIST_TYPE),
+    ]
+)
+
+INSTANCES = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("instance_id", pa.int32()),
+        ("cls", pa.string()),
+        ("points", POINTS_TYPE),
+        ("closed", pa.bool_()),
+        ("lanelet_ids", ID_LIST_TYPE),
+    ]
+)
+
+LOG_SPLITS = pa.schema([("log_id", pa.string()), ("split", pa.string())])
+
+SAMPLE_SPLITS = pa.schema(
+    [("sample_id", pa.string()), ("log_id", pa.string()), ("split", pa.string())]
+)
+
+SCENARIOS_TABLE = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("scenario", pa.string()),
+        ("instance_id", pa.int32()),
+        ("in_prior", pa.bool_()),
+    ]
+)
+
+SCENARIO_SAMPLES = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("scenario", pa.string()),
+        ("defined", pa.bool_()),
+        ("n_prior", pa.int32()),
+        ("n_masked", pa.int32()),
+    ]
+)
+
+PREDICTIONS = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("scenario", pa.string()),
+        ("cls", pa.string()),
+        ("score", pa.float32()),
+        ("points", POINTS_TYPE),
+        ("from_prior_query", pa.bool_()),
+    ]
+)
+
+TABLES: dict[str, pa.Schema] = {
+    "samples": SAMPLES,
+    "instances": INSTANCES,
+    "log_splits": LOG_SPLITS,
+    "sample_splits": SAMPLE_SPLITS,
+    "scenarios": SCENARIOS_TABLE,
+    "scenario_samples": SCENARIO_SAMPLES,
+    "predictions": PREDICTIONS,
+}
+
+#: Allowed values of categorical string columns, checked on read and write.
+_CATEGORIES: dict[str, tuple[str, ...]] = {
+    "cls": CLASSES,
+    "scenario": SCENARIOS,
+}
+_SPLIT_VALUES = SPLITS + ("drop",)
+
+
+class SchemaError(ValueError):
+    """A table does not match its documented schema."""
+
+
+def _check(table: pa.Table, name: str, where: str) -> pa.Table:
+    schema = TABLES[name]
+    missing = [f.name for f in schema if f.name not in table.column_names]
+    if missing:
+        raise SchemaError(
+            f"{where}: {name} table lacks column(s) {missing}; expected {schema.names}"
+        )
+    table = table.select(schema.names)
+    try:
+        table = table.cast(schema)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as err:
+        raise SchemaError(f"{where}: {name} table does not cast to its schema: {err}") from err
+    for column, allowed in _CATEGORIES.items():
+        if column in schema.names:
+            _check_values(table, column, allowed, name, where)
+    if "split" in schema.names:
+        _check_values(table, "split", _SPLIT_VALUES, name, where)
+    return table
+
+
+def _check_values(table: pa.Table, column: str, allowed, name: str, where: str) -> None:
+    values = table.column(column).unique().to_pylist()
+    bad = sorted(v for v in values if v not in allowed and v is not None)
+    if None in values:
+        raise SchemaError(f"{where}: {name}.{column} has null values")
+    if bad:
+        raise SchemaError(
+            f"{where}: {name}.{column} has unknown value(s) {bad[:10]}; allowed: {list(allowed)}"
+        )
+
+
+def validate(table: pa.Table, name: str, where: str = "<memory>") -> pa.Table:
+    """Return ``table`` cast to the schema of table ``name``; raise :class:`SchemaError` if it cannot be."""
+    if name not in TABLES:
+        raise KeyError(f"unknown table {name!r}; known: {sorted(TABLES)}")
+    return _check(table, name, where)
+
+
+def write_table(table: pa.Table, path: str | os.PathLike, name: str) -> None:
+    """Validate ``table`` as table ``name`` and write it to ``path`` atomically (Parquet, zstd)."""
+    table = _check(table, name, str(path))
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def read_table(path: str | os.PathLike, name: str, columns: list[str] | None = None) -> pa.Table:
+    """Read the Parquet file ``path`` as table ``name`` and check it against its schema.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist (the message names it).
+        SchemaError: a column is missing, has the wrong type or an unknown category.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{name} table not found: {path}")
+    try:
+        table = pq.read_table(path)
+    except pa.ArrowException as err:
+        raise SchemaError(f"{path}: not a readable Parquet file: {err}") from err
+    table = _check(table, name, str(path))
+    if columns is not None:
+        table = table.select(columns)
+    return table
+
+
+def empty_table(name: str) -> pa.Table:
+    """An empty table with the schema of table ``name``."""
+    return TABLES[name].empty_table()
