@@ -1,0 +1,793 @@
+"""Write a world stored in the AV2 sensor layout in the nuScenes layout (tables + map expansion).
+
+The output under ``{output}`` is what ``nuscenes-devkit`` reads:
+
+* ``{version}/*.json``: the 13 tables (``attribute``, ``calibrated_sensor``, ``category``,
+  ``ego_pose``, ``instance``, ``log``, ``map``, ``sample``, ``sample_annotation``,
+  ``sample_data``, ``scene``, ``sensor``, ``visibility``), loadable with
+  ``nuscenes.nuscenes.NuScenes(version, output)``, and ``scene_splits.json`` (the
+  scene -> split assignment, random by scene and leaky on purpose, like AV2's by-log split).
+* ``maps/expansion/{location}.json``: the map expansion (``node``, ``line``, ``polygon``,
+  ``lane``, ``lane_connector``, ``road_divider``, ``lane_divider``, ``ped_crossing``,
+  ``road_segment``, ``drivable_area``, ``arcline_path_3``, ``connectivity``, ``canvas_edge``,
+  ``version`` and the empty layers the devkit expects), loadable with
+  ``nuscenes.map_expansion.map_api.NuScenesMap(output, location)``.
+* ``maps/{token}.png``: the semantic-prior raster (drivable area, 0.1 m/px) that
+  ``NuScenes`` opens for every ``map`` record.
+* ``samples/{channel}/`` and ``sweeps/LIDAR_TOP/``: sensor files of keyframes and of the
+  LiDAR sweeps in between.
+
+Mapping from AV2 (one nuScenes *scene* and *log* per AV2 log, one *location* per AV2 city):
+
+* **Samples**: every ``keyframe_every``-th LiDAR sweep is a keyframe (sample); the other
+  sweeps are non-keyframe ``sample_data`` attached to the nearest keyframe. Ego poses are
+  AV2's poses interpolated at each sensor timestamp (linear translation, slerp rotation).
+  Timestamps become microseconds.
+* **LiDAR**: ``LIDAR_TOP`` is mounted at AV2's ``up_lidar`` translation (1.8 m above the ego
+  origin where the calibration lacks it) with nuScenes' orientation (yaw -90 deg: x right,
+  y forward, z up). AV2 sweeps (ego frame) are transformed into that frame and written as
+  ``.pcd.bin`` float32 ``(x, y, z, intensity, ring)``, ring = AV2 ``laser_number``.
+* **Cameras**: six AV2 ring cameras stand in for the six nuScenes channels (see
+  :data:`m3tr.synth.nuscenes_config.DEFAULT_CAMERAS`); each keeps its AV2 extrinsics and
+  pinhole intrinsics (AV2's radial distortion, if any, is dropped). Only the image nearest
+  to each keyframe is copied (no camera sweeps). Logs without images get no camera records.
+* **Map**: the per-log AV2 maps of one city are merged (lane segments, crossings and
+  drivable areas de-duplicated by id) into one 2D map per location (z dropped). The
+  nuScenes global frame is the AV2 city frame shifted by a whole-metre offset per city so
+  that the map and poses start ``canvas_margin_m`` from the origin (the canvas and raster
+  start at 0); the offset is stored in the map JSON under ``m3tr_source``. Lane segments
+  become ``lane`` records (``lane_connector`` inside intersections) with polygons, divider
+  segment types and straight-piece ``arcline_path_3`` centerlines; successors/predecessors
+  become ``connectivity``. Marked lane boundaries between lanes (de-duplicated, not within
+  ``edge_tolerance_m`` of the drivable-area outline) become ``road_divider`` (solid yellow
+  marks, the divider of opposite directions) or ``lane_divider`` with nuScenes segment types
+  (``DOUBLE_DASHED_WHITE`` for every dashed AV2 mark, its only dashed type;
+  ``SINGLE_SOLID_WHITE``, ``DOUBLE_SOLID_WHITE``, ``SINGLE_SOLID_YELLOW`` for solid ones;
+  mixed dash-solid marks count as solid; ``NIL`` for unmarked). Drivable areas give both
+  ``drivable_area`` and ``road_segment`` records; crossings give ``ped_crossing``.
+* **Annotations**: none (``instance``, ``sample_annotation``, ``category``, ``attribute``
+  are empty; ``visibility`` lists nuScenes' four levels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import uuid
+from collections import defaultdict
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+import pyarrow.feather as feather
+import shapely
+from PIL import Image, ImageDraw
+from scipy.spatial.transform import Rotation, Slerp
+from tqdm import tqdm
+
+from m3tr.geometry import (
+    invert_se3,
+    polyline_length,
+    quat_from_rotation,
+    resample_polyline,
+    se3_from_quat_translation,
+    transform_points,
+)
+from m3tr.io import atomic_dir, write_json
+from m3tr.synth.nuscenes_config import NUSCENES_LOCATIONS, NuScenesLayoutConfig
+
+log = logging.getLogger(__name__)
+
+TABLE_NAMES: tuple[str, ...] = (
+    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
+    "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility",
+)
+MAP_VERSION = "1.3"
+#: The resolution the devkit assumes for semantic-prior rasters.
+SEMANTIC_PRIOR_RESOLUTION_M = 0.1
+DEFAULT_LIDAR_TRANSLATION_M = (0.0, 0.0, 1.8)
+#: nuScenes' LIDAR_TOP orientation in the ego frame: x right, y forward (yaw -90 deg).
+EGO_FROM_LIDAR_ROTATION = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+NODE_GRID_M = 0.05
+
+#: AV2 ``LaneMarkType`` -> nuScenes lane-divider segment type.
+SEGMENT_TYPE_FROM_AV2: dict[str, str] = {
+    "DASHED_WHITE": "DOUBLE_DASHED_WHITE",
+    "DOUBLE_DASH_WHITE": "DOUBLE_DASHED_WHITE",
+    "DASHED_YELLOW": "DOUBLE_DASHED_WHITE",
+    "DOUBLE_DASH_YELLOW": "DOUBLE_DASHED_WHITE",
+    "SOLID_WHITE": "SINGLE_SOLID_WHITE",
+    "SOLID_BLUE": "SINGLE_SOLID_WHITE",
+    "DOUBLE_SOLID_WHITE": "DOUBLE_SOLID_WHITE",
+    "DASH_SOLID_WHITE": "SINGLE_SOLID_WHITE",
+    "SOLID_DASH_WHITE": "SINGLE_SOLID_WHITE",
+    "SOLID_YELLOW": "SINGLE_SOLID_YELLOW",
+    "DOUBLE_SOLID_YELLOW": "SINGLE_SOLID_YELLOW",
+    "DASH_SOLID_YELLOW": "SINGLE_SOLID_YELLOW",
+    "SOLID_DASH_YELLOW": "SINGLE_SOLID_YELLOW",
+    "NONE": "NIL",
+    "UNKNOWN": "NIL",
+}
+#: AV2 marks that become a nuScenes ``road_divider`` (between opposite directions).
+ROAD_DIVIDER_MARKS = frozenset({"SOLID_YELLOW", "DOUBLE_SOLID_YELLOW"})
+_LANE_TYPE = {"VEHICLE": "CAR", "BUS": "CAR", "BIKE": "BIKE"}
+_VISIBILITY = (
+    ("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+    ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+    ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+    ("4", "v80-100", "visibility of whole object is between 80 and 100%"),
+)
+_TOKEN_NAMESPACE = uuid.UUID("6f1c8a3e-2b4d-5e6f-8a9b-0c1d2e3f4a5b")
+
+
+def token(*parts: object) -> str:
+    """Deterministic 32-hex token of a record named by ``parts``."""
+    return uuid.uuid5(_TOKEN_NAMESPACE, "/".join(str(p) for p in parts)).hex
+
+
+# --------------------------------------------------------------------------- AV2 reading
+
+
+@dataclasses.dataclass(frozen=True)
+class Av2Map:
+    """The parts of one AV2 local map JSON the layout uses (city frame, metres).
+
+    Attributes:
+        lanes: lane-segment id -> dict with ``left``/``right`` (N, 2) arrays, ``left_mark``,
+            ``right_mark``, ``is_intersection``, ``lane_type``, ``successors``, ``predecessors``.
+        crossings: crossing id -> (M, 2) polygon exterior.
+        drivable_areas: area id -> (K, 2) polygon exterior.
+    """
+
+    city: str
+    path: Path
+    lanes: dict[int, dict]
+    crossings: dict[int, np.ndarray]
+    drivable_areas: dict[int, np.ndarray]
+
+
+def _xy(points: list, where: str) -> np.ndarray:
+    try:
+        xy = np.array([[float(p["x"]), float(p["y"])] for p in points], dtype=np.float64)
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"{where}: expected a list of points with 'x' and 'y', got {str(points)[:80]}") from err
+    if xy.ndim != 2 or len(xy) == 0 or not np.isfinite(xy).all():
+        raise ValueError(f"{where}: empty or non-finite coordinates")
+    return xy
+
+
+def city_from_map_path(path: Path) -> str:
+    """City code from an AV2 map file name ``log_map_archive_{log}____{CITY}_city_{n}.json``."""
+    name = path.name
+    if "____" not in name or "_city_" not in name:
+        raise ValueError(f"{path}: cannot read the city from the file name (expected '..____<CITY>_city_<n>.json')")
+    return name.split("____", 1)[1].split("_city_", 1)[0]
+
+
+def read_av2_map(path: Path) -> Av2Map:
+    """Read an AV2 ``log_map_archive_*.json``; a missing key or bad geometry raises ``ValueError`` naming it."""
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON: {err}") from err
+    for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):
+        if key not in data:
+            raise ValueError(f"{path}: missing key {key!r}")
+    lanes: dict[int, dict] = {}
+    for key, seg in data["lane_segments"].items():
+        where = f"{path}: lane_segments[{key}]"
+        try:
+            lanes[int(seg["id"])] = {
+                "left": _xy(seg["left_lane_boundary"], f"{where}.left_lane_boundary"),
+                "right": _xy(seg["right_lane_boundary"], f"{where}.right_lane_boundary"),
+                "left_mark": str(seg["left_lane_mark_type"]),
+                "right_mark": str(seg["right_lane_mark_type"]),
+                "is_intersection": bool(seg["is_intersection"]),
+                "lane_type": str(seg["lane_type"]),
+                "successors": [int(s) for s in seg["successors"]],
+                "predecessors": [int(s) for s in seg["predecessors"]],
+            }
+        except KeyError as err:
+            raise ValueError(f"{where}: missing key {err}") from err
+        for side in ("left", "right"):
+            if len(lanes[int(seg["id"])][side]) < 2:
+                raise ValueError(f"{where}.{side}_lane_boundary: needs >= 2 points")
+            mark = lanes[int(seg["id"])][f"{side}_mark"]
+            if mark not in SEGMENT_TYPE_FROM_AV2:
+                raise ValueError(f"{where}.{side}_lane_mark_type: unknown mark {mark!r}; known: {sorted(SEGMENT_TYPE_FROM_AV2)}")
+    crossings = {}
+    for key, pc in data["pedestrian_crossings"].items():
+        where = f"{path}: pedestrian_crossings[{key}]"
+        try:
+            e1, e2 = _xy(pc["edge1"], f"{where}.edge1"), _xy(pc["edge2"], f"{where}.edge2")
+            crossings[int(pc["id"])] = np.concatenate([e1, e2[::-1]], axis=0)
+        except KeyError as err:
+            raise ValueError(f"{where}: missing key {err}") from err
+    areas = {}
+    for key, da in data["drivable_areas"].items():
+        where = f"{path}: drivable_areas[{key}]"
+        try:
+            areas[int(da["id"])] = _xy(da["area_boundary"], f"{where}.area_boundary")
+        except KeyError as err:
+            raise ValueError(f"{where}: missing key {err}") from err
+    return Av2Map(city_from_map_path(path), path, lanes, crossings, areas)
+
+
+@dataclasses.dataclass
+class Av2Log:
+    """File index of one AV2-layout log."""
+
+    log_id: str
+    split: str
+    path: Path
+    map_path: Path
+    city: str
+    pose_timestamps_ns: np.ndarray  # (P,) int64, sorted
+    city_from_ego: np.ndarray  # (P, 4, 4)
+    lidar_timestamps_ns: np.ndarray  # (L,) int64, sorted
+    ego_from_sensor: dict[str, np.ndarray]  # sensor name -> (4, 4)
+    intrinsics: dict[str, np.ndarray]  # camera name -> (3, 3)
+    camera_images: dict[str, tuple[np.ndarray, list[Path]]]  # camera -> (timestamps, paths)
+
+
+def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise FileNotFoundError(f"AV2 file not found: {path}")
+    table = feather.read_table(path)
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing}; has {table.column_names}")
+    return {c: table.column(c).to_numpy() for c in columns}
+
+
+_POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+
+
+def read_av2_log(path: Path, split: str) -> Av2Log:
+    """Index one AV2 log directory (poses, calibration, sweeps, images, map file)."""
+    maps = sorted((path / "map").glob("log_map_archive_*.json"))
+    if len(maps) != 1:
+        raise FileNotFoundError(f"{path / 'map'}: expected one log_map_archive_*.json, found {len(maps)}")
+    poses = _read_feather(path / "city_SE3_egovehicle.feather", ("timestamp_ns",) + _POSE_COLUMNS)
+    order = np.argsort(poses["timestamp_ns"])
+    city_from_ego = se3_from_quat_translation(*(poses[c][order] for c in _POSE_COLUMNS))
+    lidar_dir = path / "sensors" / "lidar"
+    lidar_ts = np.array(sorted(int(p.stem) for p in lidar_dir.glob("*.feather")), dtype=np.int64)
+    if len(lidar_ts) == 0:
+        raise FileNotFoundError(f"{lidar_dir}: no LiDAR sweeps (*.feather)")
+    calib = _read_feather(path / "calibration" / "egovehicle_SE3_sensor.feather", ("sensor_name",) + _POSE_COLUMNS)
+    mats = se3_from_quat_translation(*(calib[c] for c in _POSE_COLUMNS))
+    ego_from_sensor = {str(n): m for n, m in zip(calib["sensor_name"], mats.reshape(-1, 4, 4))}
+    intr = _read_feather(
+        path / "calibration" / "intrinsics.feather", ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px")
+    )
+    intrinsics = {
+        str(n): np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        for n, fx, fy, cx, cy in zip(intr["sensor_name"], intr["fx_px"], intr["fy_px"], intr["cx_px"], intr["cy_px"])
+    }
+    images = {}
+    cam_root = path / "sensors" / "cameras"
+    if cam_root.is_dir():
+        for cam_dir in sorted(p for p in cam_root.iterdir() if p.is_dir()):
+            files = sorted(cam_dir.glob("*.jpg"), key=lambda p: int(p.stem))
+            if files:
+                images[cam_dir.name] = (np.array([int(p.stem) for p in files], dtype=np.int64), files)
+    return Av2Log(
+        log_id=path.name, split=split, path=path, map_path=maps[0], city=city_from_map_path(maps[0]),
+        pose_timestamps_ns=poses["timestamp_ns"][order].astype(np.int64), city_from_ego=city_from_ego,
+        lidar_timestamps_ns=lidar_ts, ego_from_sensor=ego_from_sensor, intrinsics=intrinsics, camera_images=images,
+    )
+
+
+def find_av2_logs(root: Path) -> list[Av2Log]:
+    """All logs under ``{root}/{train,val,test}/``, sorted by log id."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"AV2-layout root not found: {root}")
+    logs = []
+    for split in ("train", "val", "test"):
+        split_dir = root / split
+        if split_dir.is_dir():
+            for d in sorted(split_dir.iterdir()):
+                if (d / "city_SE3_egovehicle.feather").is_file():
+                    logs.append(read_av2_log(d, split))
+    if not logs:
+        raise FileNotFoundError(f"{root}: no AV2 logs found under {{train,val,test}}/<log_id>/")
+    return sorted(logs, key=lambda lg: lg.log_id)
+
+
+def interpolate_poses(timestamps_ns: np.ndarray, city_from_ego: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
+    """(Q, 4, 4) poses at ``query_ns``: linear translation and slerp rotation between the
+    neighbouring poses; queries outside the pose time range take the nearest end pose."""
+    if len(timestamps_ns) == 1:
+        return np.repeat(city_from_ego, len(query_ns), axis=0)
+    t = (timestamps_ns - timestamps_ns[0]).astype(np.float64)
+    q = np.clip((np.asarray(query_ns) - timestamps_ns[0]).astype(np.float64), t[0], t[-1])
+    out = np.zeros((len(q), 4, 4))
+    out[:, :3, :3] = Slerp(t, Rotation.from_matrix(city_from_ego[:, :3, :3]))(q).as_matrix()
+    for d in range(3):
+        out[:, d, 3] = np.interp(q, t, city_from_ego[:, d, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def nearest_index(sorted_values: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index of the nearest element of ``sorted_values`` for each query."""
+    idx = np.clip(np.searchsorted(sorted_values, queries), 1, len(sorted_values) - 1)
+    if len(sorted_values) == 1:
+        return np.zeros(len(queries), dtype=np.int64)
+    left = sorted_values[idx - 1]
+    right = sorted_values[idx]
+    return np.where(np.abs(queries - left) <= np.abs(right - queries), idx - 1, idx)
+
+
+# --------------------------------------------------------------------------- map expansion
+
+
+class _MapWriter:
+    """Accumulates the geometric layers (node/line/polygon) of one map expansion."""
+
+    def __init__(self, location: str, offset_xy: np.ndarray):
+        self.location = location
+        self.offset_xy = offset_xy
+        self.node: list[dict] = []
+        self.line: list[dict] = []
+        self.polygon: list[dict] = []
+        self._node_index: dict[tuple[int, int], str] = {}
+
+    def nodes(self, xy_city: np.ndarray) -> list[str]:
+        """Node tokens of city-frame points (shared within ``NODE_GRID_M``), consecutive repeats removed."""
+        out: list[str] = []
+        for x, y in np.asarray(xy_city) + self.offset_xy:
+            key = (int(round(x / NODE_GRID_M)), int(round(y / NODE_GRID_M)))
+            tok = self._node_index.get(key)
+            if tok is None:
+                tok = token(self.location, "node", *key)
+                self._node_index[key] = tok
+                self.node.append({"token": tok, "x": round(float(x), 4), "y": round(float(y), 4)})
+            if not out or out[-1] != tok:
+                out.append(tok)
+        return out
+
+    def add_line(self, xy_city: np.ndarray, name: str) -> tuple[str, list[str]]:
+        nodes = self.nodes(xy_city)
+        tok = token(self.location, "line", name)
+        self.line.append({"token": tok, "node_tokens": nodes})
+        return tok, nodes
+
+    def add_polygon(self, xy_city: np.ndarray, name: str) -> str | None:
+        nodes = self.nodes(xy_city)
+        if len(nodes) > 1 and nodes[0] == nodes[-1]:
+            nodes = nodes[:-1]
+        if len(set(nodes)) < 3:
+            log.warning("%s: polygon %s has fewer than 3 distinct points; skipped", self.location, name)
+            return None
+        tok = token(self.location, "polygon", name)
+        self.polygon.append({"token": tok, "exterior_node_tokens": nodes, "holes": []})
+        return tok
+
+
+def merge_city_maps(maps: list[Av2Map]) -> Av2Map:
+    """Merge the local maps of one city; elements are de-duplicated by id (the first copy wins)."""
+    lanes: dict[int, dict] = {}
+    crossings: dict[int, np.ndarray] = {}
+    areas: dict[int, np.ndarray] = {}
+    for m in maps:
+        for k, v in m.lanes.items():
+            lanes.setdefault(k, v)
+        for k, v in m.crossings.items():
+            crossings.setdefault(k, v)
+        for k, v in m.drivable_areas.items():
+            areas.setdefault(k, v)
+    return Av2Map(maps[0].city, maps[0].path, lanes, crossings, areas)
+
+
+def _boundary_key(xy: np.ndarray) -> tuple:
+    a = tuple(np.round(xy[0] * 10).astype(int))
+    b = tuple(np.round(xy[-1] * 10).astype(int))
+    return tuple(sorted([a, b]))
+
+
+def _arcline_paths(centerline_xy: np.ndarray) -> list[dict]:
+    """A polyline as a list of straight arcline paths (the devkit's ``arcline_path_3`` records)."""
+    paths = []
+    for p, q in zip(centerline_xy[:-1], centerline_xy[1:]):
+        length = float(np.hypot(*(q - p)))
+        if length < 1e-6:
+            continue
+        yaw = float(math.atan2(q[1] - p[1], q[0] - p[0]))
+        paths.append(
+            {
+                "start_pose": [float(p[0]), float(p[1]), yaw],
+                "end_pose": [float(q[0]), float(q[1]), yaw],
+                "shape": "LSL",
+                "radius": 999.0,
+                "segment_length": [0.0, length, 0.0],
+            }
+        )
+    return paths
+
+
+def _centerline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Midpoint line of two lane boundaries, about one point per 2 m."""
+    length = max(polyline_length(left), polyline_length(right))
+    num = max(2, int(math.ceil(length / 2.0)) + 1)
+    return (resample_polyline(left, num) + resample_polyline(right, num)) / 2.0
+
+
+def build_map_expansion(city_map: Av2Map, location: str, offset_xy: np.ndarray, canvas_edge: list[float],
+                        edge_tolerance_m: float) -> dict:
+    """The nuScenes map-expansion JSON object of one merged city map."""
+    w = _MapWriter(location, offset_xy)
+    off = offset_xy
+    area_polys = {}
+    for aid, xy in city_map.drivable_areas.items():
+        poly = shapely.Polygon(xy)
+        area_polys[aid] = poly if poly.is_valid else shapely.make_valid(poly)
+    outline = shapely.unary_union(list(area_polys.values())).boundary if area_polys else None
+
+    drivable_area, road_segment = [], []
+    segment_geoms, segment_tokens = [], []
+    for aid, xy in sorted(city_map.drivable_areas.items()):
+        ptok = w.add_polygon(xy, f"drivable_area/{aid}")
+        if ptok is None:
+            continue
+        da_tok = token(location, "drivable_area", aid)
+        drivable_area.append({"token": da_tok, "polygon_tokens": [ptok]})
+        rs_tok = token(location, "road_segment", aid)
+        road_segment.append({"token": rs_tok, "polygon_token": ptok, "is_intersection": False, "drivable_area_token": da_tok})
+        segment_geoms.append(area_polys[aid])
+        segment_tokens.append(rs_tok)
+    segment_tree = shapely.STRtree(segment_geoms) if segment_geoms else None
+
+    def road_segment_of(geom) -> str:
+        if segment_tree is None:
+            return ""
+        hits = segment_tree.query(geom, predicate="intersects")
+        return segment_tokens[int(hits[0])] if len(hits) else ""
+
+    lane_token = {lid: token(location, "lane", lid) for lid in city_map.lanes}
+    lane, lane_connector, arclines, connectivity = [], [], {}, {}
+    lane_divider, road_divider = [], []
+    seen_boundaries: set[tuple] = set()
+    for lid, seg in sorted(city_map.lanes.items()):
+        tok = lane_token[lid]
+        left, right = seg["left"], seg["right"]
+        ptok = w.add_polygon(np.concatenate([left, right[::-1]]), f"lane/{lid}")
+        if ptok is None:
+            continue
+        arclines[tok] = _arcline_paths(_centerline(left, right) + off)
+        connectivity[tok] = {
+            "incoming": [lane_token[p] for p in seg["predecessors"] if p in lane_token],
+            "outgoing": [lane_token[s] for s in seg["successors"] if s in lane_token],
+        }
+        if seg["is_intersection"]:
+            lane_connector.append({"token": tok, "polygon_token": ptok})
+        else:
+            sides = {}
+            for side in ("left", "right"):
+                seg_type = SEGMENT_TYPE_FROM_AV2[seg[f"{side}_mark"]]
+                sides[side] = [{"node_token": n, "segment_type": seg_type} for n in w.nodes(seg[side])]
+            from_edge, _ = w.add_line(np.stack([left[0], right[0]]), f"lane/{lid}/from_edge")
+            to_edge, _ = w.add_line(np.stack([left[-1], right[-1]]), f"lane/{lid}/to_edge")
+            lane.append(
+                {
+                    "token": tok, "polygon_token": ptok, "lane_type": _LANE_TYPE.get(seg["lane_type"], "CAR"),
+                    "from_edge_line_token": from_edge, "to_edge_line_token": to_edge,
+                    "left_lane_divider_segments": sides["left"], "right_lane_divider_segments": sides["right"],
+                }
+            )
+        for side in ("left", "right"):
+            mark, xy = seg[f"{side}_mark"], seg[side]
+            if SEGMENT_TYPE_FROM_AV2[mark] == "NIL":
+                continue
+            key = _boundary_key(xy)
+            if key in seen_boundaries:
+                continue
+            seen_boundaries.add(key)
+            if outline is not None:
+                pts = resample_polyline(xy, max(2, int(math.ceil(polyline_length(xy))) + 1))
+                if float(shapely.distance(shapely.points(pts), outline).max()) <= edge_tolerance_m:
+                    continue  # a road edge: the road segments' outline, not a divider
+            name = f"boundary/{lid}/{side}"
+            line_tok, nodes = w.add_line(xy, name)
+            if mark in ROAD_DIVIDER_MARKS:
+                road_divider.append(
+                    {"token": token(location, "road_divider", name), "line_token": line_tok,
+                     "road_segment_token": road_segment_of(shapely.LineString(xy))}
+                )
+            else:
+                seg_type = SEGMENT_TYPE_FROM_AV2[mark]
+                lane_divider.append(
+                    {"token": token(location, "lane_divider", name), "line_token": line_tok,
+                     "lane_divider_segments": [{"node_token": n, "segment_type": seg_type} for n in nodes]}
+                )
+
+    ped_crossing = []
+    for cid, xy in sorted(city_map.crossings.items()):
+        ptok = w.add_polygon(xy, f"ped_crossing/{cid}")
+        if ptok is not None:
+            ped_crossing.append(
+                {"token": token(location, "ped_crossing", cid), "polygon_token": ptok,
+                 "road_segment_token": road_segment_of(shapely.Polygon(xy))}
+            )
+
+    return {
+        "version": MAP_VERSION,
+        "canvas_edge": canvas_edge,
+        "node": w.node,
+        "line": w.line,
+        "polygon": w.polygon,
+        "drivable_area": drivable_area,
+        "road_segment": road_segment,
+        "road_block": [],
+        "lane": lane,
+        "lane_connector": lane_connector,
+        "ped_crossing": ped_crossing,
+        "walkway": [],
+        "stop_line": [],
+        "carpark_area": [],
+        "road_divider": road_divider,
+        "lane_divider": lane_divider,
+        "traffic_light": [],
+        "arcline_path_3": arclines,
+        "connectivity": connectivity,
+        "m3tr_source": {
+            "city": city_map.city,
+            "global_from_city_offset_m": [float(offset_xy[0]), float(offset_xy[1])],
+        },
+    }
+
+
+def write_semantic_prior(path: Path, drivable_areas: list[np.ndarray], offset_xy: np.ndarray, canvas_edge) -> None:
+    """Rasterize drivable areas (global frame) at 0.1 m/px into the devkit's semantic-prior PNG."""
+    res = SEMANTIC_PRIOR_RESOLUTION_M
+    width_px, height_px = int(math.ceil(canvas_edge[0] / res)), int(math.ceil(canvas_edge[1] / res))
+    img = Image.new("L", (width_px, height_px), 0)
+    draw = ImageDraw.Draw(img)
+    for xy in drivable_areas:
+        g = xy + offset_xy
+        draw.polygon([(float(x / res), float(height_px - y / res)) for x, y in g], fill=255)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path, compress_level=1)
+
+
+def assign_locations(cities: list[str], explicit: dict[str, str]) -> dict[str, str]:
+    """AV2 city -> nuScenes map name: ``explicit`` first, the remaining names in sorted order."""
+    free = [loc for loc in NUSCENES_LOCATIONS if loc not in explicit.values()]
+    out = {}
+    for city in sorted(cities):
+        if city in explicit:
+            out[city] = explicit[city]
+        elif free:
+            out[city] = free.pop(0)
+        else:
+            raise ValueError(
+                f"locations: city {city!r} has no nuScenes map name left; the devkit knows only "
+                f"{list(NUSCENES_LOCATIONS)} and cities {sorted(cities)} need one each"
+            )
+    return out
+
+
+def assign_scene_splits(scene_names: list[str], fractions: dict[str, float], seed: int) -> dict[str, list[str]]:
+    """Random scene -> split assignment (cut of a seeded permutation by cumulative fractions)."""
+    names = sorted(scene_names)
+    perm = np.random.default_rng(seed).permutation(len(names))
+    out: dict[str, list[str]] = {s: [] for s in ("train", "val", "test")}
+    cuts = np.round(np.cumsum([fractions.get(s, 0.0) for s in ("train", "val", "test")]) * len(names)).astype(int)
+    for rank, i in enumerate(perm):
+        split = ("train", "val", "test")[int(np.searchsorted(cuts, rank, side="right"))] if rank < cuts[-1] else "train"
+        out[split].append(names[i])
+    return {k: sorted(v) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _pose_record(tok: str, timestamp_us: int, pose: np.ndarray) -> dict:
+    q = quat_from_rotation(pose[:3, :3])
+    return {"token": tok, "timestamp": int(timestamp_us), "rotation": [float(v) for v in q],
+            "translation": [float(v) for v in pose[:3, 3]]}
+
+
+def _link(records: list[dict]) -> None:
+    for i, rec in enumerate(records):
+        rec["prev"] = records[i - 1]["token"] if i > 0 else ""
+        rec["next"] = records[i + 1]["token"] if i + 1 < len(records) else ""
+
+
+def write_nuscenes_layout(cfg: NuScenesLayoutConfig, version: str) -> dict:
+    """Write the nuScenes-layout dataset of the AV2-layout world ``cfg.source`` into ``cfg.output``.
+
+    The output directory is replaced atomically.
+
+    Returns:
+        A summary: counts of scenes, samples, sweeps, camera images and map records per location.
+    """
+    logs = find_av2_logs(Path(cfg.source))
+    cities = sorted({lg.city for lg in logs})
+    locations = assign_locations(cities, cfg.locations)
+    maps_by_city: dict[str, list[Av2Map]] = defaultdict(list)
+    for lg in logs:
+        maps_by_city[lg.city].append(read_av2_map(lg.map_path))
+    with atomic_dir(cfg.output) as out:
+        out.chmod(0o755)
+        offsets = _city_offsets(logs, maps_by_city, cfg.canvas_margin_m)
+        tables = _write_sensor_tables(logs, locations, offsets, cfg, out)
+        summary = _write_maps(logs, locations, maps_by_city, offsets, cfg, out, tables)
+        table_dir = out / version
+        table_dir.mkdir(parents=True, exist_ok=True)
+        for name in TABLE_NAMES:
+            write_json(table_dir / f"{name}.json", tables[name], indent=None)
+        splits = assign_scene_splits([s["name"] for s in tables["scene"]], cfg.split_fractions, cfg.split_seed)
+        write_json(table_dir / "scene_splits.json", splits)
+        summary.update(
+            {
+                "version": version,
+                "scenes": len(tables["scene"]),
+                "samples": len(tables["sample"]),
+                "sample_data": len(tables["sample_data"]),
+                "scene_splits": {k: len(v) for k, v in splits.items()},
+            }
+        )
+    log.info("wrote nuScenes layout %s/%s: %s", cfg.output, version, summary)
+    return summary
+
+
+def _city_offsets(logs: list[Av2Log], maps_by_city: dict[str, list[Av2Map]], margin_m: float):
+    """Per city: global_from_city xy offset (whole metres) and canvas edge [width, height]."""
+    out = {}
+    for city, maps in maps_by_city.items():
+        xy = [lg.city_from_ego[:, :2, 3] for lg in logs if lg.city == city]
+        for m in maps:
+            xy += [v["left"] for v in m.lanes.values()] + [v["right"] for v in m.lanes.values()]
+            xy += list(m.crossings.values()) + list(m.drivable_areas.values())
+        allxy = np.concatenate(xy, axis=0)
+        offset = np.floor(margin_m - allxy.min(axis=0))
+        canvas = np.ceil(allxy.max(axis=0) + offset + margin_m)
+        out[city] = (offset, [float(canvas[0]), float(canvas[1])])
+    return out
+
+
+def _write_sensor_tables(logs, locations, offsets, cfg: NuScenesLayoutConfig, out: Path) -> dict:
+    tables: dict[str, list] = {name: [] for name in TABLE_NAMES}
+    tables["visibility"] = [{"token": t, "level": lvl, "description": d} for t, lvl, d in _VISIBILITY]
+    channels = ["LIDAR_TOP"] + list(cfg.cameras)
+    sensor_token = {ch: token("sensor", ch) for ch in channels}
+    tables["sensor"] = [
+        {"token": sensor_token[ch], "channel": ch, "modality": "lidar" if ch == "LIDAR_TOP" else "camera"}
+        for ch in channels
+    ]
+    for i, lg in enumerate(tqdm(logs, desc="nuScenes layout", unit="log")):
+        offset_xy, _ = offsets[lg.city]
+        global_from_city = np.eye(4)
+        global_from_city[:2, 3] = offset_xy
+        scene_name = f"scene-{i + 1:04d}"
+        log_tok, scene_tok = token("log", lg.log_id), token("scene", lg.log_id)
+        date = datetime.fromtimestamp(int(lg.lidar_timestamps_ns[0]) / 1e9, tz=timezone.utc).strftime("%Y-%m-%d")
+        tables["log"].append({"token": log_tok, "logfile": lg.log_id, "vehicle": "m3tr", "date_captured": date,
+                              "location": locations[lg.city]})
+        # calibrated sensors
+        ego_from_lidar = np.eye(4)
+        ego_from_lidar[:3, :3] = EGO_FROM_LIDAR_ROTATION
+        lidar_t = lg.ego_from_sensor["up_lidar"][:3, 3] if "up_lidar" in lg.ego_from_sensor else DEFAULT_LIDAR_TRANSLATION_M
+        ego_from_lidar[:3, 3] = lidar_t
+        calib_tok = {}
+        cams = {}
+        for ch in channels:
+            if ch == "LIDAR_TOP":
+                mat, intr = ego_from_lidar, []
+            else:
+                cam = cfg.cameras[ch]
+                if cam not in lg.camera_images:
+                    continue
+                if cam not in lg.ego_from_sensor or cam not in lg.intrinsics:
+                    raise ValueError(f"{lg.path / 'calibration'}: camera {cam!r} has images but no calibration")
+                mat, intr = lg.ego_from_sensor[cam], lg.intrinsics[cam].tolist()
+                cams[ch] = cam
+            calib_tok[ch] = token("calibrated_sensor", lg.log_id, ch)
+            rec = _pose_record(calib_tok[ch], 0, mat)
+            del rec["timestamp"]
+            rec.update({"sensor_token": sensor_token[ch], "camera_intrinsic": intr})
+            tables["calibrated_sensor"].append(rec)
+        missing = [ch for ch in cfg.cameras if ch not in cams]
+        if missing:
+            log.warning("%s: no images for %s; those channels get no sample_data", lg.log_id, missing)
+        # samples
+        lidar_ts = lg.lidar_timestamps_ns
+        key_idx = np.arange(0, len(lidar_ts), cfg.keyframe_every)
+        key_ts = lidar_ts[key_idx]
+        samples = [{"token": token("sample", lg.log_id, int(t)), "timestamp": int(t) // 1000, "scene_token": scene_tok}
+                   for t in key_ts]
+        _link(samples)
+        tables["sample"].extend(samples)
+        tables["scene"].append(
+            {"token": scene_tok, "log_token": log_tok, "nbr_samples": len(samples),
+             "first_sample_token": samples[0]["token"], "last_sample_token": samples[-1]["token"],
+             "name": scene_name, "description": f"AV2 log {lg.log_id} ({lg.split}), city {lg.city}"}
+        )
+
+        def pose_at(ts_ns: np.ndarray) -> np.ndarray:
+            ts_ns = np.asarray(ts_ns, dtype=np.int64)
+            j = nearest_index(lg.pose_timestamps_ns, ts_ns)
+            gap = np.abs(lg.pose_timestamps_ns[j] - ts_ns).max()
+            if gap > 100_000_000:
+                log.warning("%s: nearest ego pose is %.3f s from a sensor timestamp", lg.log_id, gap / 1e9)
+            return global_from_city @ interpolate_poses(lg.pose_timestamps_ns, lg.city_from_ego, ts_ns)
+
+        # LiDAR (keyframes and sweeps)
+        lidar_from_ego = invert_se3(ego_from_lidar)
+        nearest_key = nearest_index(key_ts, lidar_ts)
+        is_key = np.zeros(len(lidar_ts), dtype=bool)
+        is_key[key_idx] = True
+        poses = pose_at(lidar_ts)
+        lidar_records = []
+        for j, ts in enumerate(lidar_ts):
+            src = lg.path / "sensors" / "lidar" / f"{ts}.feather"
+            cols = _read_feather(src, ("x", "y", "z", "intensity", "laser_number"))
+            xyz_lidar = transform_points(lidar_from_ego, np.stack([cols["x"], cols["y"], cols["z"]], axis=1))
+            pts = np.column_stack([xyz_lidar, cols["intensity"], cols["laser_number"]]).astype(np.float32)
+            folder = "samples" if is_key[j] else "sweeps"
+            rel = f"{folder}/LIDAR_TOP/{lg.log_id}__LIDAR_TOP__{int(ts) // 1000}.pcd.bin"
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            pts.tofile(out / rel)
+            tok = token("sample_data", lg.log_id, "LIDAR_TOP", int(ts))
+            tables["ego_pose"].append(_pose_record(tok, int(ts) // 1000, poses[j]))
+            lidar_records.append(
+                {"token": tok, "sample_token": samples[nearest_key[j]]["token"], "ego_pose_token": tok,
+                 "calibrated_sensor_token": calib_tok["LIDAR_TOP"], "timestamp": int(ts) // 1000,
+                 "fileformat": "pcd", "is_key_frame": bool(is_key[j]), "height": 0, "width": 0, "filename": rel}
+            )
+        _link(lidar_records)
+        tables["sample_data"].extend(lidar_records)
+        # cameras (the image nearest to each keyframe)
+        for ch, cam in cams.items():
+            cam_ts, files = lg.camera_images[cam]
+            nearest = nearest_index(cam_ts, key_ts)
+            poses = pose_at(cam_ts[nearest])
+            records = []
+            for k, j in enumerate(nearest):
+                src = files[j]
+                rel = f"samples/{ch}/{lg.log_id}__{ch}__{int(cam_ts[j]) // 1000}__{k}.jpg"
+                (out / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, out / rel)
+                with Image.open(src) as im:
+                    width, height = im.size
+                tok = token("sample_data", lg.log_id, ch, k)
+                tables["ego_pose"].append(_pose_record(tok, int(cam_ts[j]) // 1000, poses[k]))
+                records.append(
+                    {"token": tok, "sample_token": samples[k]["token"], "ego_pose_token": tok,
+                     "calibrated_sensor_token": calib_tok[ch], "timestamp": int(cam_ts[j]) // 1000,
+                     "fileformat": "jpg", "is_key_frame": True, "height": height, "width": width, "filename": rel}
+                )
+            _link(records)
+            tables["sample_data"].extend(records)
+    return tables
+
+
+def _write_maps(logs, locations, maps_by_city, offsets, cfg: NuScenesLayoutConfig, out: Path, tables: dict) -> dict:
+    summary: dict = {"locations": {}}
+    for city, maps in sorted(maps_by_city.items()):
+        location = locations[city]
+        offset_xy, canvas = offsets[city]
+        merged = merge_city_maps(maps)
+        expansion = build_map_expansion(merged, location, offset_xy, canvas, cfg.edge_tolerance_m)
+        expansion["m3tr_source"]["logs"] = sorted(lg.log_id for lg in logs if lg.city == city)
+        write_json(out / "maps" / "expansion" / f"{location}.json", expansion, indent=None)
+        map_tok = token("map", location)
+        filename = f"maps/{map_tok}.png"
+        write_semantic_prior(out / filename, list(merged.drivable_areas.values()), offset_xy, canvas)
+        tables["map"].append(
+            {"token": map_tok, "log_tokens": [token("log", lg.log_id) for lg in logs if lg.city == city],
+             "category": "semantic_prior", "filename": filename}
+        )
+        summary["locations"][location] = {
+            "city": city,
+            "offset_m": [float(v) for v in offset_xy],
+            **{layer: len(expansion[layer]) for layer in ("lane", "lane_connector", "road_divider", "lane_divider",
+                                                        "ped_crossing", "road_segment")},
+        }
+    return summary

@@ -1,0 +1,41 @@
+"""Stage ``convert_labels_nuscenes``: nuScenes-layout root -> samples + instances tables, summary.
+
+Reads ``datasets.nuscenes`` (root, version) and ``labels_nuscenes:`` of ``params.yaml``;
+writes ``{out}/samples.parquet``, ``{out}/instances.parquet`` and ``{out}/summary.json``
+atomically.
+
+    python stages/convert_labels_nuscenes.py --out data/labels/nuscenes
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from m3tr.config import from_dict, load_section, load_yaml
+from m3tr.datasets.nuscenes import convert_nuscenes
+from m3tr.datasets.nuscenes_config import NuScenesDatasetConfig, NuScenesLabelConfig
+from m3tr.io import write_json
+from m3tr.schema import write_table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("data/labels/nuscenes"), help="output directory")
+    parser.add_argument("--params", default="params.yaml")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = load_section(NuScenesLabelConfig, "labels_nuscenes", args.params)
+    datasets = load_yaml(args.params).get("datasets", {})
+    dataset = from_dict(NuScenesDatasetConfig, datasets.get("nuscenes"), f"{args.params}:datasets.nuscenes")
+    samples, instances, summary = convert_nuscenes(dataset.root, dataset.version, cfg)
+    write_table(samples, args.out / "samples.parquet", "samples")
+    write_table(instances, args.out / "instances.parquet", "instances")
+    write_json(args.out / "summary.json", summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
