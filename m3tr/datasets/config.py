@@ -1,0 +1,137 @@
+"""Typed configuration of the ``labels:`` section of ``params.yaml`` (the ``convert_labels`` stage).
+
+Parsed strictly by :func:`m3tr.config.load_section`: unknown keys and values outside
+their allowed sets raise :class:`m3tr.config.ConfigError` naming the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+#: How AV2 mixed markings (``DASH_SOLID_*``, ``SOLID_DASH_*``) are tagged in Lanelet2.
+MixedMarkAs = Literal["solid", "dashed"]
+#: ``m3tr``: the five M3TR classes. ``maptrv2``: one undifferentiated divider class, no centerlines.
+LabelStyle = Literal["m3tr", "maptrv2"]
+#: Where samples are taken in an AV2-style log.
+SampleSource = Literal["lidar", "poses"]
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """The local map patch around the ego vehicle, in the ego frame (x forward, y left).
+
+    Attributes:
+        x_range_m: (min, max) of x, metres.
+        y_range_m: (min, max) of y, metres.
+    """
+
+    x_range_m: tuple[float, float] = (-30.0, 30.0)
+    y_range_m: tuple[float, float] = (-15.0, 15.0)
+
+    def __post_init__(self) -> None:
+        for name in ("x_range_m", "y_range_m"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"labels.patch.{name}: expected min < max, got {[lo, hi]}")
+
+
+@dataclass(frozen=True)
+class CenterlineConfig:
+    """Bounds on the per-sample enumeration of centerline paths.
+
+    Attributes:
+        max_paths: at most this many root-to-leaf paths per sample; further paths are
+            cut and counted in the summary.
+        max_seconds: CPU-time budget of the enumeration per sample.
+        dedup_distance_m: two clipped paths whose corresponding points (both resampled
+            to ``dedup_points`` by arc length) all lie closer than this are one path.
+        dedup_points: resampling used for the de-duplication test.
+    """
+
+    max_paths: int = 64
+    max_seconds: float = 0.05
+    dedup_distance_m: float = 0.5
+    dedup_points: int = 20
+
+    def __post_init__(self) -> None:
+        if self.max_paths < 1:
+            raise ValueError(f"labels.centerline.max_paths: expected >= 1, got {self.max_paths}")
+        if self.max_seconds <= 0:
+            raise ValueError(f"labels.centerline.max_seconds: expected > 0, got {self.max_seconds}")
+        if self.dedup_distance_m < 0:
+            raise ValueError(f"labels.centerline.dedup_distance_m: expected >= 0, got {self.dedup_distance_m}")
+        if self.dedup_points < 2:
+            raise ValueError(f"labels.centerline.dedup_points: expected >= 2, got {self.dedup_points}")
+
+
+@dataclass(frozen=True)
+class LabelsConfig:
+    """Parameters of the label conversion (``labels:`` in ``params.yaml``).
+
+    Attributes:
+        label_style: ``m3tr`` (five classes) or ``maptrv2`` (older labels: every divider as
+            ``divider_solid`` standing for the single ``divider`` class, no centerlines; see
+            :mod:`m3tr.datasets.label_compare`).
+        mixed_mark_as: Lanelet2 subtype of ``DASH_SOLID_*`` / ``SOLID_DASH_*`` markings.
+        patch: the ego-frame patch.
+        merge_distance_m: map points closer than this are one Lanelet2 point.
+        min_divider_length_m: dividers shorter than this (after clipping) are dropped.
+        divider_boundary_distance_m: a divider whose every point lies within this distance
+            of a road boundary duplicates the boundary and is dropped.
+        boundary_lanelet_distance_m: a boundary piece lists the lanelets whose bounds come
+            this close to it.
+        min_boundary_length_m: boundary pieces shorter than this are dropped.
+        min_centerline_length_m: centerline pieces shorter than this are dropped.
+        centerline: bounds of the centerline-path enumeration.
+        ego_match_distance_m: the ego lanelet must lie within this distance of the ego.
+        ego_match_heading_deg: and its direction within this angle of the ego heading.
+        map_margin_m: a sample whose ego position is farther than this outside the bounding
+            box of its log's map is skipped (logged, counted in the summary).
+        sample_source: ``lidar``: one sample per LiDAR sweep (the AV2 convention);
+            ``poses``: one sample per ``pose_stride``-th ego pose (for logs with few sweeps).
+        pose_stride: stride over ego poses when ``sample_source`` is ``poses``.
+        max_samples_per_log: keep at most this many samples per log (evenly spaced); 0 = all.
+        comparison_samples: samples (evenly over logs) of the comparison with the older
+            MapTRv2-style labels; 0 = all.
+        comparison_distance_m: distance within which two dividers' points agree in that comparison.
+    """
+
+    label_style: LabelStyle = "m3tr"
+    mixed_mark_as: MixedMarkAs = "solid"
+    patch: PatchConfig = field(default_factory=PatchConfig)
+    merge_distance_m: float = 0.05
+    min_divider_length_m: float = 1.0
+    divider_boundary_distance_m: float = 0.5
+    boundary_lanelet_distance_m: float = 1.0
+    min_boundary_length_m: float = 0.5
+    min_centerline_length_m: float = 1.0
+    centerline: CenterlineConfig = field(default_factory=CenterlineConfig)
+    ego_match_distance_m: float = 1.0
+    ego_match_heading_deg: float = 45.0
+    map_margin_m: float = 50.0
+    sample_source: SampleSource = "lidar"
+    pose_stride: int = 10
+    max_samples_per_log: int = 0
+    comparison_samples: int = 500
+    comparison_distance_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        nonneg = (
+            "merge_distance_m", "min_divider_length_m", "divider_boundary_distance_m",
+            "boundary_lanelet_distance_m", "min_boundary_length_m", "min_centerline_length_m",
+            "ego_match_distance_m", "map_margin_m",
+        )
+        for name in nonneg:
+            if getattr(self, name) < 0:
+                raise ValueError(f"labels.{name}: expected >= 0, got {getattr(self, name)}")
+        if not 0 < self.ego_match_heading_deg <= 180:
+            raise ValueError(f"labels.ego_match_heading_deg: expected in (0, 180], got {self.ego_match_heading_deg}")
+        if self.pose_stride < 1:
+            raise ValueError(f"labels.pose_stride: expected >= 1, got {self.pose_stride}")
+        if self.comparison_samples < 0:
+            raise ValueError(f"labels.comparison_samples: expected >= 0, got {self.comparison_samples}")
+        if self.comparison_distance_m <= 0:
+            raise ValueError(f"labels.comparison_distance_m: expected > 0, got {self.comparison_distance_m}")
+        if self.max_samples_per_log < 0:
+            raise ValueError(f"labels.max_samples_per_log: expected >= 0, got {self.max_samples_per_log}")

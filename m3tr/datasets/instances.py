@@ -1,0 +1,465 @@
+"""Per-sample vector instances in the ego frame from a log's Lanelet2 map.
+
+For one ego pose, every per-log polyline (built once by
+:func:`m3tr.datasets.lanelet2_map.build_lanelet_map`) is moved into the ego frame with one
+matrix product and clipped to the axis-aligned patch with a vectorised Liang-Barsky
+clipper; clipped points take their z by linear interpolation along the 3D segment.
+
+Classes:
+
+* ``divider_dashed`` / ``divider_solid``: compound marking linestrings (joined along
+  successor lanelets while the marking stays the same), clipped; pieces shorter than
+  ``min_divider_length_m`` are dropped (duplicates of road boundaries were removed per log).
+* ``boundary``: the drivable-area outline rings, clipped; a ring cut by the patch gives one
+  piece per crossing (a ring wholly inside stays one closed instance).
+* ``centerline``: lane centerline paths (LaneGAP, Liao et al. 2023): the centerlines of the
+  lanelets inside the patch concatenated along every root-to-leaf path of the successor
+  graph restricted to the patch, clipped, near-duplicates removed. The enumeration is capped
+  by ``max_paths`` and ``max_seconds`` per sample; a capped sample is reported.
+* ``ped_crossing``: crosswalk polygons clipped to the patch (Sutherland-Hodgman), closed.
+
+With ``label_style: maptrv2`` the older-style dividers (one class, stored as
+``divider_solid``; see :mod:`m3tr.datasets.label_compare`) replace ours and no centerline
+is produced. A sample whose ego lies outside its map's extent (plus ``map_margin_m``) raises
+:class:`SampleSkipped`; a sample whose patch holds nothing is valid and has no instance.
+
+Ego lanelet: ``lanelet2.matching.getDeterministicMatches`` at the ego pose, keeping lanes
+(not crosswalks) in their driving direction whose direction at the ego lies within
+``ego_match_heading_deg`` of the ego heading; the nearest (then best-aligned) wins.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from lanelet2 import matching
+from numpy.typing import NDArray
+
+from m3tr.constants import CLASSES, MapClass
+from m3tr.datasets.config import LabelsConfig
+from m3tr.datasets.lanelet2_map import Av2LaneletMap, PolylineSet, neighbour_ids
+from m3tr.geometry import invert_se3, resample_polyline, yaw_from_se3
+
+logger = logging.getLogger(__name__)
+
+NDArrayFloat = NDArray[np.float64]
+
+
+class SampleSkipped(ValueError):
+    """A sample cannot be labelled (e.g. its pose lies outside its log's map); the message names it."""
+
+
+@dataclass
+class Instance:
+    """One ground-truth element of a sample.
+
+    Attributes:
+        cls: one of :data:`m3tr.constants.CLASSES`.
+        points: (N, 3) float64 ego-frame metres (closed: first point not repeated).
+        closed: polygon / closed ring.
+        lanelet_ids: the lanelets it was built from (sorted, unique).
+    """
+
+    cls: str
+    points: NDArrayFloat
+    closed: bool
+    lanelet_ids: list[int]
+
+
+@dataclass
+class SampleLabels:
+    """The labels of one sample.
+
+    Attributes:
+        instances: in class order.
+        ego_lanelet_id: matched ego lanelet or None.
+        ego_lane_lanelet_ids: ego lanelet + lanelets on a patch root-to-leaf path through it.
+        ego_road_lanelet_ids: the same for the ego lanelet and its same-direction neighbours.
+        centerline_paths_cut: root-to-leaf paths not enumerated because of the cap.
+        centerline_capped: the cap was hit.
+    """
+
+    instances: list[Instance] = field(default_factory=list)
+    ego_lanelet_id: int | None = None
+    ego_lane_lanelet_ids: list[int] = field(default_factory=list)
+    ego_road_lanelet_ids: list[int] = field(default_factory=list)
+    centerline_paths_cut: int = 0
+    centerline_capped: bool = False
+
+
+@dataclass
+class ClippedSet:
+    """Polyline pieces after clipping: ``pieces[i]`` (n_i, 3), source polyline, lanelets, closed."""
+
+    pieces: list[NDArrayFloat]
+    source: list[int]
+    lanelet_ids: list[list[int]]
+    closed: list[bool]
+
+
+def clip_polylines(
+    points: NDArrayFloat,
+    offsets: NDArray[np.int64],
+    closed: NDArray[np.bool_],
+    box: tuple[float, float, float, float],
+    seg_lanelets: list[list[tuple[int, ...]]] | None = None,
+) -> ClippedSet:
+    """Clip many polylines to an axis-aligned box at once (Liang-Barsky per segment).
+
+    Args:
+        points: (V, 3) vertices of all polylines (already in the box's frame).
+        offsets: (K + 1,) polyline starts.
+        closed: (K,) closed rings (their closing edge is clipped too).
+        box: (xmin, ymin, xmax, ymax).
+        seg_lanelets: optional per-polyline, per-segment lanelet id tuples.
+
+    Returns:
+        The pieces inside the box; z is interpolated linearly along each 3D segment. A closed
+        ring wholly inside stays closed; a cut ring gives open pieces, the one through its
+        first vertex joined across it.
+    """
+    xmin, ymin, xmax, ymax = box
+    k = len(offsets) - 1
+    empty = ClippedSet([], [], [], [])
+    if k == 0:
+        return empty
+    counts = np.diff(offsets)
+    ring = np.asarray(closed, dtype=bool) & (counts >= 3)
+    # rings: append their first vertex so that the closing edge is an ordinary segment
+    if ring.any():
+        pts = np.insert(points, offsets[1:][ring], points[offsets[:-1][ring]], axis=0)
+        ext_counts = counts + ring
+    else:
+        pts, ext_counts = points, counts
+    n_seg = np.maximum(ext_counts - 1, 0)
+    seg_off = np.concatenate([[0], np.cumsum(n_seg)])
+    owners = np.repeat(np.arange(k), n_seg)
+    seg_index = np.arange(seg_off[-1]) - seg_off[:-1][owners]
+    ext_off = np.concatenate([[0], np.cumsum(ext_counts)])
+    starts = ext_off[:-1][owners] + seg_index
+    p0 = pts[starts]
+    d = pts[starts + 1] - p0
+    t0 = np.zeros(len(p0))
+    t1 = np.ones(len(p0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis, lo, hi in ((0, xmin, xmax), (1, ymin, ymax)):
+            da, pa = d[:, axis], p0[:, axis]
+            ta = (lo - pa) / da
+            tb = (hi - pa) / da
+            flat = da == 0
+            inside = (pa >= lo) & (pa <= hi)
+            tmin = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
+            tmax = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
+            t0 = np.maximum(t0, tmin)
+            t1 = np.minimum(t1, tmax)
+    kept = np.nonzero(t0 < t1)[0]
+    if len(kept) == 0:
+        return empty
+    kt0, kt1 = t0[kept], t1[kept]
+    a = p0[kept] + kt0[:, None] * d[kept]
+    b = p0[kept] + kt1[:, None] * d[kept]
+    kown = owners[kept]
+    new_piece = np.ones(len(kept), dtype=bool)
+    new_piece[1:] = (kown[1:] != kown[:-1]) | (np.diff(kept) != 1) | (kt0[1:] > 0) | (kt1[:-1] < 1)
+    new_piece |= kt0 > 0
+    n_a = np.cumsum(new_piece)
+    out = np.empty((len(kept) + int(n_a[-1]), 3))
+    pos_b = np.arange(len(kept)) + n_a
+    out[pos_b] = b
+    pos_a = pos_b[new_piece] - 1
+    out[pos_a] = a[new_piece]
+    pieces = np.split(out, pos_a[1:])
+    first = np.nonzero(new_piece)[0]
+    last = np.concatenate([first[1:] - 1, [len(kept) - 1]])
+    src = kown[first].tolist()
+    kseg = seg_index[kept]
+    if seg_lanelets is None:
+        lan: list[list[int]] = [[] for _ in pieces]
+    else:
+        lan = []
+        for f, l, o in zip(first.tolist(), last.tolist(), src):
+            table = seg_lanelets[o]
+            ids = set()
+            for s in kseg[f : l + 1].tolist():
+                ids.update(table[s])
+            lan.append(sorted(ids))
+    is_closed = [False] * len(pieces)
+    if not ring[kown].any():
+        return ClippedSet(pieces, src, lan, is_closed)
+    drop = set()
+    for i in np.nonzero(ring[kown[first]])[0].tolist():
+        o = src[i]
+        f, l = first[i], last[i]
+        starts_at_0 = kseg[f] == 0 and kt0[f] == 0
+        if starts_at_0 and l - f + 1 == n_seg[o] and kt1[l] == 1:
+            pieces[i] = pieces[i][:-1]  # the whole ring is inside
+            is_closed[i] = True
+        elif starts_at_0:  # joins the piece ending at the ring's last segment
+            for j in range(len(pieces)):
+                if j != i and src[j] == o and kseg[last[j]] == n_seg[o] - 1 and kt1[last[j]] == 1:
+                    pieces[j] = np.concatenate([pieces[j], pieces[i][1:]])
+                    lan[j] = sorted(set(lan[j]) | set(lan[i]))
+                    drop.add(i)
+                    break
+    keep = [i for i in range(len(pieces)) if i not in drop]
+    return ClippedSet([pieces[i] for i in keep], [src[i] for i in keep], [lan[i] for i in keep], [is_closed[i] for i in keep])
+
+
+def clip_polygon(poly: NDArrayFloat, box: tuple[float, float, float, float]) -> NDArrayFloat:
+    """Clip a polygon (N, 3) to an axis-aligned box (Sutherland-Hodgman), z interpolated.
+
+    Returns:
+        (M, 3) vertices of the clipped polygon, M = 0 when it lies outside the box.
+    """
+    xmin, ymin, xmax, ymax = box
+    out = np.asarray(poly, dtype=np.float64)
+    if (out[:, 0] >= xmin).all() and (out[:, 0] <= xmax).all() and (out[:, 1] >= ymin).all() and (out[:, 1] <= ymax).all():
+        return out.copy()
+    for axis, limit, keep_greater in ((0, xmin, True), (0, xmax, False), (1, ymin, True), (1, ymax, False)):
+        if len(out) == 0:
+            break
+        v = out[:, axis] - limit
+        inside = v >= 0 if keep_greater else v <= 0
+        nxt = np.roll(out, -1, axis=0)
+        vn = np.roll(v, -1)
+        inside_n = np.roll(inside, -1)
+        res = []
+        for i in range(len(out)):
+            if inside[i]:
+                res.append(out[i])
+            if inside[i] != inside_n[i]:
+                t = v[i] / (v[i] - vn[i])
+                res.append(out[i] + t * (nxt[i] - out[i]))
+        out = np.array(res).reshape(-1, 3)
+    if len(out):
+        keep = np.ones(len(out), dtype=bool)
+        keep[1:] = np.linalg.norm(np.diff(out[:, :2], axis=0), axis=1) > 1e-9
+        out = out[keep]
+        if len(out) > 1 and np.linalg.norm(out[0, :2] - out[-1, :2]) <= 1e-9:
+            out = out[:-1]
+    return out
+
+
+def _length(p: NDArrayFloat, closed: bool = False) -> float:
+    if len(p) < 2:
+        return 0.0
+    seg = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1).sum()
+    if closed:
+        seg += np.linalg.norm(p[0, :2] - p[-1, :2])
+    return float(seg)
+
+
+def _to_ego(ego_from_city: NDArrayFloat, pts: NDArrayFloat) -> NDArrayFloat:
+    return pts @ ego_from_city[:3, :3].T + ego_from_city[:3, 3]
+
+
+def _clip_set(ps: PolylineSet, ego_from_city, box, city_from_ego) -> ClippedSet:
+    """Clip the polylines of ``ps`` near the ego; ``source`` indexes ``ps``."""
+    if len(ps) == 0:
+        return ClippedSet([], [], [], [])
+    radius = float(np.hypot(max(abs(box[0]), abs(box[2])), max(abs(box[1]), abs(box[3]))))
+    sub, idx = ps.near(float(city_from_ego[0, 3]), float(city_from_ego[1, 3]), radius)
+    if len(sub) == 0:
+        return ClippedSet([], [], [], [])
+    out = clip_polylines(_to_ego(ego_from_city, sub.points), sub.offsets, sub.closed, box, sub.seg_lanelets)
+    out.source = idx[np.asarray(out.source, dtype=np.int64)].tolist() if out.source else []
+    return out
+
+
+def match_ego_lanelet(lmap: Av2LaneletMap, city_from_ego: NDArrayFloat, cfg: LabelsConfig) -> int | None:
+    """The ego lanelet: position and heading matched, or None.
+
+    Uses ``lanelet2.matching.getDeterministicMatches`` within ``ego_match_distance_m``, keeps
+    non-inverted lane lanelets whose direction at the ego is within ``ego_match_heading_deg``.
+    """
+    x, y = float(city_from_ego[0, 3]), float(city_from_ego[1, 3])
+    yaw = float(yaw_from_se3(city_from_ego))
+    obj = matching.Object2d(0, matching.Pose2d(x, y, yaw), [])
+    best = None
+    max_dev = np.deg2rad(cfg.ego_match_heading_deg)
+    for m in matching.getDeterministicMatches(lmap.lanelet_map, obj, cfg.ego_match_distance_m):
+        llt = m.lanelet
+        if llt.inverted() or llt.id not in lmap.lanelet_index:
+            continue
+        c = lmap.centerlines.line(lmap.lanelet_index[llt.id])[:, :2]
+        seg = np.diff(c, axis=0)
+        mid = (c[:-1] + c[1:]) / 2
+        j = int(np.argmin(np.linalg.norm(mid - (x, y), axis=1)))
+        dev = abs((np.arctan2(seg[j, 1], seg[j, 0]) - yaw + np.pi) % (2 * np.pi) - np.pi)
+        if dev > max_dev:
+            continue
+        key = (float(m.distance), dev)
+        if best is None or key < best[0]:
+            best = (key, int(llt.id))
+    return None if best is None else best[1]
+
+
+def _reach(start: int, nodes: set[int], edges: dict[int, list[int]]) -> set[int]:
+    seen = {start}
+    stack = [start]
+    while stack:
+        n = stack.pop()
+        for m in edges.get(n, ()):
+            if m in nodes and m not in seen:
+                seen.add(m)
+                stack.append(m)
+    return seen
+
+
+def enumerate_paths(
+    nodes: set[int], successors: dict[int, list[int]], predecessors: dict[int, list[int]], max_paths: int, max_seconds: float
+) -> tuple[list[list[int]], int, bool]:
+    """Root-to-leaf paths of the successor graph restricted to ``nodes`` (cycles broken).
+
+    Returns:
+        paths: lists of lanelet ids.
+        n_cut: a lower bound on the paths left out by the cap (one per pending branch / root).
+        capped: the path-count or time cap was hit.
+    """
+    succ = {n: [m for m in successors.get(n, ()) if m in nodes] for n in nodes}
+    roots = sorted(n for n in nodes if not any(p in nodes for p in predecessors.get(n, ())))
+    paths: list[list[int]] = []
+    n_cut = 0
+    capped = False
+    t_end = time.process_time() + max_seconds
+
+    def run(root: int) -> None:
+        nonlocal n_cut, capped
+        if capped:
+            n_cut += 1
+            return
+        stack = [(root, [root])]
+        while stack:
+            node, path = stack.pop()
+            nxt = [m for m in succ[node] if m not in path]
+            if not nxt:
+                if len(paths) >= max_paths or time.process_time() > t_end:
+                    capped = True
+                    n_cut += 1 + len(stack)  # every pending branch holds at least one more path
+                    return
+                paths.append(path)
+                continue
+            for m in reversed(nxt):
+                stack.append((m, path + [m]))
+
+    reached: set[int] = set()
+    for r in roots:
+        run(r)
+        reached |= _reach(r, nodes, succ)
+    for n in sorted(nodes):  # components that are pure cycles have no root
+        if n not in reached:
+            run(n)
+            reached |= _reach(n, nodes, succ)
+    return paths, n_cut, capped
+
+
+def sample_instances(lmap: Av2LaneletMap, city_from_ego: NDArrayFloat, cfg: LabelsConfig, sample_id: str = "") -> SampleLabels:
+    """All instances of one sample and its ego-lanelet columns.
+
+    Args:
+        lmap: the log's map (built once per log).
+        city_from_ego: (4, 4) ego pose.
+        cfg: label parameters.
+        sample_id: names the sample in errors and logs.
+
+    Raises:
+        SampleSkipped: non-finite pose or ego outside the map extent (+ ``map_margin_m``).
+    """
+    if not np.isfinite(city_from_ego).all():
+        raise SampleSkipped(f"{sample_id}: non-finite ego pose")
+    x, y = city_from_ego[0, 3], city_from_ego[1, 3]
+    xmin, ymin, xmax, ymax = lmap.extent
+    mg = cfg.map_margin_m
+    if not (xmin - mg <= x <= xmax + mg and ymin - mg <= y <= ymax + mg):
+        raise SampleSkipped(
+            f"{sample_id}: ego position ({x:.1f}, {y:.1f}) lies outside the map of log {lmap.log_id} "
+            f"(extent x [{xmin:.1f}, {xmax:.1f}], y [{ymin:.1f}, {ymax:.1f}], margin {mg} m)"
+        )
+    ego_from_city = invert_se3(city_from_ego)
+    box = (cfg.patch.x_range_m[0], cfg.patch.y_range_m[0], cfg.patch.x_range_m[1], cfg.patch.y_range_m[1])
+    out = SampleLabels()
+    old_style = cfg.label_style == "maptrv2"
+
+    # dividers
+    dset = lmap.dividers_maptrv2 if old_style else lmap.dividers
+    divs = _clip_set(dset, ego_from_city, box, city_from_ego)
+    for p, s, lan in zip(divs.pieces, divs.source, divs.lanelet_ids):
+        if _length(p) >= cfg.min_divider_length_m:
+            out.instances.append(Instance(dset.cls[s], p, False, lan))
+    # boundaries
+    bnd = _clip_set(lmap.boundaries, ego_from_city, box, city_from_ego)
+    for p, lan, closed in zip(bnd.pieces, bnd.lanelet_ids, bnd.closed):
+        if _length(p, closed) >= cfg.min_boundary_length_m:
+            out.instances.append(Instance(MapClass.BOUNDARY.value, p, closed, lan))
+    # centerlines (lanelets inside the patch also drive the ego columns)
+    cen = _clip_set(lmap.centerlines, ego_from_city, box, city_from_ego)
+    in_patch = {int(lmap.lane_ids[s]) for s in cen.source}
+    if not old_style and in_patch:
+        paths, n_cut, capped = enumerate_paths(
+            in_patch, lmap.successors, lmap.predecessors, cfg.centerline.max_paths, cfg.centerline.max_seconds
+        )
+        out.centerline_paths_cut, out.centerline_capped = n_cut, capped
+        out.instances.extend(_centerline_instances(lmap, paths, ego_from_city, box, cfg))
+    # crossings
+    cps = lmap.crossings
+    if len(cps):
+        ego_pts = _to_ego(ego_from_city, cps.points)
+        for k in range(len(cps)):
+            poly = ego_pts[cps.offsets[k] : cps.offsets[k + 1]]
+            if poly[:, 0].max() < box[0] or poly[:, 0].min() > box[2] or poly[:, 1].max() < box[1] or poly[:, 1].min() > box[3]:
+                continue
+            clipped = clip_polygon(poly, box)
+            if len(clipped) >= 3:
+                out.instances.append(Instance(MapClass.PED_CROSSING.value, clipped, True, list(cps.seg_lanelets[k][0])))
+    out.instances.sort(key=lambda inst: CLASSES.index(inst.cls))
+
+    # ego columns
+    ego = match_ego_lanelet(lmap, city_from_ego, cfg)
+    if ego is not None:
+        nodes = in_patch | {ego}
+        lane = _reach(ego, nodes, lmap.successors) | _reach(ego, nodes, lmap.predecessors)
+        road = set(lane)
+        for nb in neighbour_ids(lmap.routing_graph, lmap.lanelet(ego)):
+            nodes_nb = nodes | {nb}
+            road |= _reach(nb, nodes_nb, lmap.successors) | _reach(nb, nodes_nb, lmap.predecessors)
+        out.ego_lanelet_id = ego
+        out.ego_lane_lanelet_ids = sorted(lane)
+        out.ego_road_lanelet_ids = sorted(road)
+    return out
+
+
+def _centerline_instances(lmap: Av2LaneletMap, paths, ego_from_city, box, cfg: LabelsConfig) -> list[Instance]:
+    lines, segs = [], []
+    for path in paths:
+        parts, seg = [], []
+        for n, lid in enumerate(path):
+            c = lmap.centerlines.line(lmap.lanelet_index[lid])
+            if n > 0:
+                c = c[1:]
+            parts.append(c)
+            seg.extend([(lid,)] * (len(c) - (1 if n == 0 else 0)))
+        lines.append(np.concatenate(parts))
+        segs.append(seg)
+    if not lines:
+        return []
+    ps = PolylineSet.from_lists(lines, [False] * len(lines), ["centerline"] * len(lines), segs)
+    clipped = clip_polylines(_to_ego(ego_from_city, ps.points), ps.offsets, ps.closed, box, ps.seg_lanelets)
+    kept: list[Instance] = []
+    sigs: list[NDArrayFloat] = []
+    npts = cfg.centerline.dedup_points
+    for p, lan in zip(clipped.pieces, clipped.lanelet_ids):
+        if _length(p) < cfg.min_centerline_length_m:
+            continue
+        sig = resample_polyline(p[:, :2], npts)
+        if sigs and cfg.centerline.dedup_distance_m > 0:
+            dist = np.linalg.norm(np.stack(sigs) - sig[None], axis=2).max(axis=1)
+            if dist.min() < cfg.centerline.dedup_distance_m:
+                j = int(np.argmin(dist))
+                kept[j].lanelet_ids = sorted(set(kept[j].lanelet_ids) | set(lan))
+                continue
+        sigs.append(sig)
+        kept.append(Instance(MapClass.CENTERLINE.value, p, False, lan))
+    return kept

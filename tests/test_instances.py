@@ -1,0 +1,248 @@
+"""Per-sample instances on a hand-built road whose labels are known by construction; bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+import shapely
+
+from m3tr.config import ConfigError, from_dict
+from m3tr.datasets.config import LabelsConfig
+from m3tr.datasets.instances import clip_polygon, clip_polylines, enumerate_paths, sample_instances
+from m3tr.datasets.labels import LabelConversionError, build_log_map, convert_av2
+from m3tr.datasets.av2 import list_logs
+from m3tr.geometry import se3_from_quat_translation
+from m3tr.schema import read_table, write_table
+from synthetic_av2_map import CROSSING_ID, IDS, pose_row, road_map, write_log
+
+CFG = LabelsConfig()
+BOX = (-30.0, -15.0, 30.0, 15.0)
+
+
+def _pose(x, y, yaw=0.0):
+    return se3_from_quat_translation(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2), x, y, 0.0)
+
+
+@pytest.fixture
+def road(tmp_path):
+    write_log(tmp_path, road_map(), [pose_row(1, 45.0, 5.25)])
+    return build_log_map(list_logs(tmp_path)[0], CFG)
+
+
+def test_clip_polylines_matches_shapely_and_interpolates_z():
+    rng = np.random.default_rng(0)
+    lines = [np.column_stack([rng.uniform(-50, 50, (n, 2)), rng.uniform(0, 5, n)]) for n in (2, 5, 9, 30)]
+    offsets = np.cumsum([0] + [len(x) for x in lines])
+    out = clip_polylines(np.concatenate(lines), offsets, np.zeros(len(lines), bool), BOX)
+    box = shapely.box(*BOX)
+    for k, line in enumerate(lines):
+        ref = shapely.intersection(shapely.LineString(line[:, :2]), box)
+        mine = [p for p, s in zip(out.pieces, out.source) if s == k]
+        assert sum(shapely.LineString(p[:, :2]).length for p in mine) == pytest.approx(ref.length, abs=1e-6)
+        for p in mine:
+            assert (p[:, 0] >= BOX[0] - 1e-9).all() and (p[:, 0] <= BOX[2] + 1e-9).all()
+            # each clipped point lies on the 3D line: z agrees with interpolation along it
+            src = shapely.LineString(line)
+            for q in p:
+                d = src.project(shapely.Point(q[:2]))
+                assert src.interpolate(d).has_z and src.interpolate(d).z == pytest.approx(q[2], abs=1e-6)
+
+
+def test_clip_closed_ring_inside_stays_closed_cut_ring_joins_over_first_vertex():
+    inside = np.array([[0, 0, 0], [5, 0, 0], [5, 5, 0], [0, 5, 0]], float)
+    cut = np.array([[20, 0, 0], [40, 0, 0], [40, 5, 0], [20, 5, 0]], float)  # first vertex inside
+    pts = np.concatenate([inside, cut])
+    out = clip_polylines(pts, np.array([0, 4, 8]), np.array([True, True]), BOX)
+    assert out.closed == [True, False]
+    assert len(out.pieces[0]) == 4
+    assert len(out.pieces[1]) == 4  # (30,5) -> (20,5) -> (20,0) -> (30,0): one piece through vertex 0
+    assert out.pieces[1][0].tolist() == [30, 5, 0] and out.pieces[1][-1].tolist() == [30, 0, 0]
+
+
+def test_clip_polygon():
+    square = np.array([[20, -5, 1], [40, -5, 1], [40, 5, 3], [20, 5, 3]], float)
+    clipped = clip_polygon(square, BOX)
+    assert shapely.Polygon(clipped[:, :2]).area == pytest.approx(100.0)
+    assert clip_polygon(square + [100, 0, 0], BOX).shape == (0, 3)
+
+
+def test_path_enumeration_is_capped_not_hanging():
+    # a ladder of 20 diamonds has 2**20 root-to-leaf paths
+    succ, pred = {}, {}
+    for i in range(20):
+        a, b, c, d = 4 * i, 4 * i + 1, 4 * i + 2, 4 * (i + 1)
+        succ.setdefault(a, []).extend([b, c])
+        succ[b] = [d]
+        succ[c] = [d]
+    for u, vs in succ.items():
+        for v in vs:
+            pred.setdefault(v, []).append(u)
+    nodes = set(succ) | {80}
+    paths, n_cut, capped = enumerate_paths(nodes, succ, pred, max_paths=10, max_seconds=1.0)
+    assert len(paths) == 10 and capped and n_cut >= 1
+    paths, _, capped = enumerate_paths({0, 1, 2, 4}, succ, pred, max_paths=10, max_seconds=1.0)
+    assert sorted(paths) == [[0, 1, 4], [0, 2, 4]] and not capped
+
+
+def test_road_labels_known_by_construction(road):
+    labels = sample_instances(road, _pose(45.0, 5.25), CFG, "s")
+    counts = Counter(i.cls for i in labels.instances)
+    assert counts == {"divider_dashed": 2, "divider_solid": 1, "boundary": 2, "centerline": 4, "ped_crossing": 1}
+    for inst in labels.instances:
+        if inst.cls in ("divider_dashed", "divider_solid", "boundary", "centerline"):
+            assert inst.points[:, 0].min() == pytest.approx(-30.0) and inst.points[:, 0].max() == pytest.approx(30.0)
+            # z interpolated along the 3D line (z = 0.01 * x_city, x_city = x_ego + 45)
+            assert np.allclose(inst.points[:, 2], 0.01 * (inst.points[:, 0] + 45.0), atol=1e-5)
+    dashed_y = sorted(float(i.points[0, 1]) for i in labels.instances if i.cls == "divider_dashed")
+    assert dashed_y == pytest.approx([-1.75, 1.75])
+    solid = next(i for i in labels.instances if i.cls == "divider_solid")
+    assert solid.lanelet_ids == sorted([IDS["C1"], IDS["C2"], IDS["D1"], IDS["D2"]])  # shared: lists both sides
+    ab = next(i for i in labels.instances if i.cls == "divider_dashed" and i.points[0, 1] < 0)
+    assert ab.lanelet_ids == sorted([IDS["A1"], IDS["A2"], IDS["B1"], IDS["B2"]])
+    crossing = next(i for i in labels.instances if i.cls == "ped_crossing")
+    assert crossing.closed and len(crossing.points) == 4
+    assert CROSSING_ID in crossing.lanelet_ids and IDS["B2"] in crossing.lanelet_ids
+    cl = sorted((i for i in labels.instances if i.cls == "centerline"), key=lambda i: i.points[0, 1])
+    assert [c.lanelet_ids for c in cl] == [[IDS[f"{k}1"], IDS[f"{k}2"]] for k in "ABCD"]
+    assert cl[3].points[0, 0] > cl[3].points[-1, 0]  # lane D runs backwards
+    # ego columns
+    assert labels.ego_lanelet_id == IDS["B1"]
+    assert labels.ego_lane_lanelet_ids == [IDS["B1"], IDS["B2"]]
+    assert labels.ego_road_lanelet_ids == sorted(IDS[f"{k}{s}"] for k in "ABC" for s in (1, 2))
+
+
+def test_ego_heading_decides_the_lanelet(road):
+    backwards = sample_instances(road, _pose(45.0, 5.25, math.pi), CFG)
+    assert backwards.ego_lanelet_id is None  # no lane drives -x at y = 5.25
+    in_d = sample_instances(road, _pose(45.0, 12.25, math.pi), CFG)
+    assert in_d.ego_lanelet_id == IDS["D1"]
+    assert in_d.ego_road_lanelet_ids == [IDS["D1"], IDS["D2"]]
+
+
+def test_mark_change_and_maptrv2_style(tmp_path):
+    write_log(tmp_path, road_map(mark_bc_second="SOLID_WHITE"), [pose_row(1, 45.0, 5.25)])
+    lmap = build_log_map(list_logs(tmp_path)[0], CFG)
+    ours = Counter(i.cls for i in sample_instances(lmap, _pose(45.0, 5.25), CFG).instances)
+    assert ours["divider_dashed"] == 2 and ours["divider_solid"] == 2  # B|C: dashed then solid
+    old = Counter(i.cls for i in sample_instances(lmap, _pose(45.0, 5.25), dataclasses.replace(CFG, label_style="maptrv2")).instances)
+    assert old == {"divider_solid": 5, "boundary": 2, "ped_crossing": 1}  # one divider class, no centerlines
+
+
+def test_short_dividers_dropped(road):
+    cfg = dataclasses.replace(CFG, min_divider_length_m=61.0)
+    labels = sample_instances(road, _pose(45.0, 5.25), cfg)
+    assert not any(i.cls.startswith("divider") for i in labels.instances)
+
+
+def test_convert_tables_and_bad_poses(tmp_path):
+    poses = [
+        pose_row(1_000, 45.0, 5.25),
+        pose_row(2_000, 50.0, 60.0),  # inside the map margin, nothing in its patch: a valid empty sample
+        pose_row(3_000, 5000.0, 5.0),  # outside the map: skipped, named
+    ]
+    write_log(tmp_path, road_map(), poses)
+    result = convert_av2(tmp_path, CFG, progress=False)
+    samples, instances = result.samples, result.instances
+    assert samples.num_rows == 2
+    ids = samples.column("sample_id").to_pylist()
+    counts = Counter(instances.column("sample_id").to_pylist())
+    assert counts[ids[0]] == 10 and counts[ids[1]] == 0
+    assert samples.column("ego_lanelet_id").to_pylist() == [IDS["B1"], None]
+    assert samples.column("lidar_path").to_pylist()[0].endswith("sensors/lidar/1000.feather")
+    assert result.summary["n_empty_samples"] == 1
+    assert result.summary["skipped"]["n_samples"] == 1
+    assert "_3000" in result.summary["skipped"]["samples"][0]["reason"] and "outside the map" in result.summary["skipped"]["samples"][0]["reason"]
+    assert result.summary["counts_per_city"]["TST"]["divider_dashed"] == 2
+    write_table(samples, tmp_path / "s.parquet", "samples")
+    write_table(instances, tmp_path / "i.parquet", "instances")
+    back = read_table(tmp_path / "i.parquet", "instances")
+    assert back.num_rows == 10 and back.column("points").type.value_type.list_size == 3
+
+
+def test_nan_pose_row_is_dropped_and_far_samples_skipped(tmp_path):
+    poses = [pose_row(t, 45.0, 5.25) for t in (0, 100_000_000, 200_000_000)]
+    poses.append(pose_row(1_000_000_000, math.nan, 5.25))
+    write_log(tmp_path, road_map(), poses)
+    result = convert_av2(tmp_path, CFG, progress=False)
+    assert result.samples.num_rows == 3  # the sweep at t = 1 s has no pose within 0.2 s
+    assert result.summary["skipped"]["n_samples"] == 1
+    assert "no ego pose within" in result.summary["skipped"]["samples"][0]["reason"]
+
+
+def test_no_usable_sample_is_an_error_naming_the_cause(tmp_path):
+    write_log(tmp_path, road_map(), [pose_row(1, 5000.0, 5.0)])
+    with pytest.raises(LabelConversionError, match="outside the map"):
+        convert_av2(tmp_path, CFG, progress=False)
+    m = road_map()
+    del m["lane_segments"]
+    write_log(tmp_path / "b", m, [pose_row(1, 45.0, 5.25)])
+    with pytest.raises(LabelConversionError, match="lane_segments"):
+        convert_av2(tmp_path / "b", CFG, progress=False)
+
+
+def test_broken_log_is_skipped_beside_a_good_one(tmp_path):
+    write_log(tmp_path, road_map(), [pose_row(1, 45.0, 5.25)], log_id="good")
+    bad = road_map()
+    del bad["drivable_areas"]
+    write_log(tmp_path, bad, [pose_row(1, 45.0, 5.25)], log_id="bad")
+    result = convert_av2(tmp_path, CFG, progress=False)
+    assert result.samples.column("log_id").to_pylist() == ["good"]
+    assert result.summary["skipped"]["logs"][0]["log_id"] == "bad"
+    assert "drivable_areas" in result.summary["skipped"]["logs"][0]["reason"]
+
+
+def test_nan_lane_is_reported_in_summary(tmp_path):
+    m = road_map()
+    m["lane_segments"][str(IDS["A1"])]["left_lane_boundary"][1]["x"] = math.nan
+    write_log(tmp_path, m, [pose_row(1, 45.0, 5.25)])
+    result = convert_av2(tmp_path, CFG, progress=False)
+    problems = result.summary["lanelet2_validation"]
+    assert problems["n_problems"] >= 1
+    assert any(str(IDS["A1"]) in p and "non-finite" in p for p in next(iter(problems["by_log"].values())))
+    assert result.instances.num_rows > 0
+
+
+def test_config_is_strict():
+    with pytest.raises(ConfigError, match="label_style"):
+        from_dict(LabelsConfig, {"label_style": "maptr"}, "params.yaml:labels")
+    with pytest.raises(ConfigError, match="pach"):
+        from_dict(LabelsConfig, {"pach": {}}, "params.yaml:labels")
+    with pytest.raises(ConfigError, match="x_range_m"):
+        from_dict(LabelsConfig, {"patch": {"x_range_m": [30, -30]}}, "params.yaml:labels")
+    cfg = from_dict(LabelsConfig, {"patch": {"x_range_m": [-50, 50]}, "centerline": {"max_paths": 8}}, "p")
+    assert cfg.patch.x_range_m == (-50.0, 50.0) and cfg.centerline.max_paths == 8
+
+
+def test_map_without_usable_elements_is_an_error(tmp_path):
+    m = road_map()
+    m["drivable_areas"] = {}
+    for lane in m["lane_segments"].values():
+        lane["left_lane_boundary"] = lane["left_lane_boundary"][:1]
+    write_log(tmp_path, m, [pose_row(1, 45.0, 5.25)])
+    with pytest.raises(LabelConversionError, match="no usable lane segment"):
+        convert_av2(tmp_path, CFG, progress=False)
+
+
+def test_maptrv2_style_tables(tmp_path):
+    write_log(tmp_path, road_map(mark_bc_second="SOLID_WHITE"), [pose_row(1, 45.0, 5.25)])
+    result = convert_av2(tmp_path, dataclasses.replace(CFG, label_style="maptrv2"), progress=False)
+    assert result.summary["counts_per_class"] == {"divider_dashed": 0, "divider_solid": 5, "boundary": 2, "ped_crossing": 1}
+    assert set(result.instances.column("cls").to_pylist()) == {"divider_solid", "boundary", "ped_crossing"}
+
+
+def test_label_comparison_counts():
+    from m3tr.datasets.label_compare import compare_sample
+
+    line = lambda x0, x1, y=0.0: np.column_stack([np.linspace(x0, x1, 11), np.full(11, y), np.zeros(11)])  # noqa: E731
+    same = compare_sample([line(0, 10), line(0, 10, 5)], ["divider_dashed", "divider_solid"], [line(0, 10), line(0, 10, 5)])
+    assert (same["missed"], same["merged"], same["split"], same["matched"], same["extra"]) == (0, 0, 0, 2, 0)
+    # dashed then solid on one line: the older single-class set makes them one instance
+    merged = compare_sample([line(0, 10), line(10, 20)], ["divider_dashed", "divider_solid"], [line(0, 20)])
+    assert merged["merged"] == 2 and merged["missed"] == 0 and merged["matched"] == 0
+    # a divider the older set lacks; an older divider that is none of ours
+    other = compare_sample([line(0, 10), line(0, 10, 5)], ["divider_solid"] * 2, [line(0, 10), line(0, 10, -8)])
+    assert other["missed"] == 1 and other["extra"] == 1 and other["matched"] == 1
