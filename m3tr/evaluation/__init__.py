@@ -1,0 +1,13 @@
+"""Evaluation: MapTR-compatible Chamfer mAP and M3TR's prior-aware mAP^C on Parquet tables.
+
+* :mod:`m3tr.evaluation.resample` batched arc-length resampling of ragged elements
+* :mod:`m3tr.evaluation.chamfer`  Chamfer distance of candidate pairs (with exact pruning)
+* :mod:`m3tr.evaluation.ap`       greedy matching and all-point-interpolated AP
+* :mod:`m3tr.evaluation.evaluate` tables in, results dict out (``evaluate_predictions``,
+  ``evaluate_scenario``, ``scenario_entry``)
+* :mod:`m3tr.evaluation.config`   the ``evaluate:`` section of ``params.yaml``
+* :mod:`m3tr.evaluation.pipeline` one model's metrics file (the ``evaluate@<model>`` stage)
+* :mod:`m3tr.evaluation.cli`      the ``m3tr evaluate`` command
+
+The metric definition and the input rules are in ``docs/evaluation.md``.
+"""
