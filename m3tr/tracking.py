@@ -1,0 +1,338 @@
+"""Experiment tracking: the one module of m3tr that talks to MLflow.
+
+Where runs go: ``MLFLOW_TRACKING_URI`` when set, else ``sqlite:///<repo>/mlflow.db`` with
+artifacts under ``<repo>/mlruns`` (``<repo>``: the nearest directory above the working
+directory holding ``dvc.yaml`` or ``.git``; for queued ``dvc exp run`` workspaces the
+repository they were started from). Browse them with
+``mlflow ui --backend-store-uri sqlite:///mlflow.db``.
+
+Runs are grouped in one experiment per dataset and table (``m3tr/<dataset>``, or
+``m3tr/<dataset>/<table>``), so the MLflow comparison view lines up comparable runs.
+Each training is one run carrying every parameter (flattened to dotted keys), the tags
+``git_commit``, ``dvc_exp`` (``DVC_EXP_NAME`` under ``dvc exp run``), ``dataset``,
+``method``, ``scenario``, ``regime``, per-step losses, per-epoch metrics and the
+checkpoint and config as artifacts. A pipeline can group the runs of one
+``dvc repro`` under a parent run: pass ``parent_run_id`` or set ``M3TR_PARENT_RUN_ID``.
+
+MLflow metric names allow only letters, digits, ``_ - . / : `` and spaces; the project's
+metric keys such as ``val/AP_C/divider_solid@1.0m`` are logged with ``@`` written as
+``_at_`` (:func:`mlflow_key`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from m3tr.config import flatten
+
+log = logging.getLogger(__name__)
+
+PARENT_RUN_ENV = "M3TR_PARENT_RUN_ID"
+_BAD_KEY_CHARS = re.compile(r"[^/\w.\- :]")
+_MAX_PARAM_CHARS = 6000
+
+
+def repo_root(start: str | Path | None = None) -> Path:
+    """The nearest directory at or above ``start`` (default: cwd) with ``dvc.yaml`` or ``.git``.
+
+    Inside a temporary DVC experiment workspace (``<repo>/.dvc/tmp/exps/...``, used by
+    ``dvc exp run --queue`` / ``--temp``) it is the original ``<repo>``, so that queued
+    experiments log into the repository's store instead of a workspace that is deleted.
+    """
+    here = Path(start or Path.cwd()).resolve()
+    marker = f"{os.sep}.dvc{os.sep}tmp{os.sep}exps{os.sep}"
+    if marker in f"{here}{os.sep}":
+        return Path(f"{here}{os.sep}".split(marker)[0])
+    for d in (here, *here.parents):
+        if (d / "dvc.yaml").is_file() or (d / ".git").exists():
+            return d
+    return here
+
+
+def tracking_uri(root: str | Path | None = None) -> str:
+    """``MLFLOW_TRACKING_URI`` if set, else the repository's ``sqlite:///<repo>/mlflow.db``."""
+    env = os.environ.get("MLFLOW_TRACKING_URI")
+    if env:
+        return env
+    return f"sqlite:///{repo_root(root) / 'mlflow.db'}"
+
+
+def artifact_root(uri: str | None = None) -> str | None:
+    """Where new experiments keep their artifacts: ``mlruns/`` beside a SQLite store (as a file
+    URI; ``<repo>/mlruns`` by default); None (the server's default) for other stores."""
+    uri = uri or tracking_uri()
+    if not uri.startswith("sqlite:///"):
+        return None
+    return (Path(uri[len("sqlite:///"):]).resolve().parent / "mlruns").as_uri()
+
+
+def experiment_name(dataset: str, table: str | None = None) -> str:
+    """``m3tr/<dataset>`` or ``m3tr/<dataset>/<table>``."""
+    return f"m3tr/{dataset}" if table is None else f"m3tr/{dataset}/{table}"
+
+
+def mlflow_key(key: str) -> str:
+    """A metric/param key MLflow accepts: ``@`` -> ``_at_``, other disallowed characters -> ``_``."""
+    return _BAD_KEY_CHARS.sub("_", key.replace("@", "_at_"))
+
+
+def git_commit(root: str | Path | None = None) -> str | None:
+    """The checked-out commit of the repository, or None outside git / before the first commit."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo_root(root), capture_output=True, text=True, timeout=10, check=False
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _client(uri: str | None = None):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=uri or tracking_uri())
+
+
+def get_or_create_experiment(name: str, uri: str | None = None) -> str:
+    """The id of experiment ``name``, created (artifacts under ``<repo>/mlruns``) if absent."""
+    client = _client(uri)
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    try:
+        return client.create_experiment(name, artifact_location=artifact_root(uri or tracking_uri()))
+    except Exception:  # created concurrently by another stage
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+class Run:
+    """One MLflow run; every method is a no-op on a disabled run (non-zero DDP ranks, tests).
+
+    Create with :func:`start_run` (or ``Run.disabled()``).
+    """
+
+    def __init__(self, client=None, run_id: str | None = None, experiment_id: str | None = None) -> None:
+        self._client = client
+        self.run_id = run_id
+        self.experiment_id = experiment_id
+
+    @classmethod
+    def disabled(cls) -> "Run":
+        return cls()
+
+    @property
+    def enabled(self) -> bool:
+        return self._client is not None
+
+    def log_params(self, params: Mapping[str, Any] | Any) -> None:
+        """Log parameters (a nested mapping or a dataclass is flattened to dotted keys)."""
+        if not self.enabled:
+            return
+        from mlflow.entities import Param
+
+        flat = flatten(params)
+        items = [Param(mlflow_key(k), str(v)[:_MAX_PARAM_CHARS]) for k, v in flat.items()]
+        for i in range(0, len(items), 100):
+            self._client.log_batch(self.run_id, params=items[i : i + 100])
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int | None = None) -> None:
+        """Log numeric metrics at ``step``; None values (absent class) are skipped."""
+        if not self.enabled:
+            return
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(mlflow_key(k), float(v), now, int(step or 0)) for k, v in metrics.items() if v is not None]
+        for i in range(0, len(items), 500):
+            self._client.log_batch(self.run_id, metrics=items[i : i + 500])
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        if not self.enabled:
+            return
+        from mlflow.entities import RunTag
+
+        items = [RunTag(k, str(v)) for k, v in tags.items() if v is not None]
+        if items:
+            self._client.log_batch(self.run_id, tags=items)
+
+    def log_artifact(self, path: str | Path, artifact_path: str | None = None) -> None:
+        if self.enabled:
+            self._client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def end(self, status: str = "FINISHED") -> None:
+        """Mark the run FINISHED (or FAILED / KILLED)."""
+        if self.enabled:
+            self._client.set_terminated(self.run_id, status)
+
+
+def start_run(
+    dataset: str,
+    run_name: str,
+    tags: Mapping[str, Any] | None = None,
+    params: Mapping[str, Any] | None = None,
+    table: str | None = None,
+    parent_run_id: str | None = None,
+    resume_run_id: str | None = None,
+    uri: str | None = None,
+) -> Run:
+    """Start (or resume) the MLflow run of one training.
+
+    Args:
+        dataset: dataset key; with ``table`` it names the experiment (:func:`experiment_name`).
+        run_name: shown in the MLflow UI (the model name).
+        tags: extra tags (method, scenario, regime, ...); ``git_commit``, ``dvc_exp`` and
+            ``dataset`` are added.
+        params: parameters, flattened.
+        parent_run_id: nest the run under this run (default: ``$M3TR_PARENT_RUN_ID``).
+        resume_run_id: continue this existing run (a resumed training) instead.
+        uri: tracking URI (default :func:`tracking_uri`).
+    """
+    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+
+    uri = uri or tracking_uri()
+    client = _client(uri)
+    exp_id = get_or_create_experiment(experiment_name(dataset, table), uri)
+    if resume_run_id is not None:
+        client.update_run(resume_run_id, status="RUNNING")
+        run = Run(client, resume_run_id, exp_id)
+        log.info("resuming MLflow run %s", resume_run_id)
+        return run
+    parent_run_id = parent_run_id or os.environ.get(PARENT_RUN_ENV) or None
+    all_tags = {
+        MLFLOW_RUN_NAME: run_name,
+        "git_commit": git_commit(),
+        "dvc_exp": os.environ.get("DVC_EXP_NAME"),
+        "dataset": dataset,
+        **(tags or {}),
+    }
+    if parent_run_id:
+        all_tags[MLFLOW_PARENT_RUN_ID] = parent_run_id
+    created = client.create_run(exp_id, tags={k: str(v) for k, v in all_tags.items() if v is not None}, run_name=run_name)
+    run = Run(client, created.info.run_id, exp_id)
+    if params:
+        run.log_params(params)
+    log.info("MLflow run %s in experiment %s (%s)", run.run_id, experiment_name(dataset, table), uri)
+    return run
+
+
+def log_metrics_to_run(run_id: str, metrics: Mapping[str, float], step: int | None = None, uri: str | None = None) -> None:
+    """Add metrics to an existing (possibly finished) run, e.g. test metrics from ``evaluate``."""
+    Run(_client(uri), run_id).log_metrics(metrics, step)
+
+
+# --------------------------------------------------------------------------- study (report stage)
+# Functions used by the report stage (m3tr.reports.report) to read the training runs back,
+# group them under the study's parent run and attach the tables.
+
+
+def run_info(run_id: str, uri: str | None = None) -> dict[str, Any] | None:
+    """``{"run_id", "experiment_id", "name", "status", "tags", "metrics", "params"}`` of a run, or None if unknown."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        run = _client(uri).get_run(run_id)
+    except MlflowException:
+        return None
+    return {
+        "run_id": run.info.run_id,
+        "experiment_id": run.info.experiment_id,
+        "name": run.info.run_name,
+        "status": run.info.status,
+        "tags": dict(run.data.tags),
+        "metrics": dict(run.data.metrics),
+        "params": dict(run.data.params),
+    }
+
+
+def set_run_tags(run_id: str, tags: Mapping[str, Any], uri: str | None = None) -> None:
+    """Set tags on an existing run (e.g. ``mlflow.parentRunId`` to nest it under a study run)."""
+    Run(_client(uri), run_id).set_tags(tags)
+
+
+def start_run_in_experiment(experiment_id: str, run_name: str, tags: Mapping[str, Any] | None = None,
+                            uri: str | None = None) -> Run:
+    """Start a run in an existing experiment, tagged with ``git_commit`` and ``dvc_exp``."""
+    from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
+
+    client = _client(uri)
+    all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "dvc_exp": os.environ.get("DVC_EXP_NAME"), **(tags or {})}
+    created = client.create_run(experiment_id, tags={k: str(v) for k, v in all_tags.items() if v is not None}, run_name=run_name)
+    return Run(client, created.info.run_id, experiment_id)
+
+
+def log_table(run_id: str, data: Mapping[str, list], artifact_file: str, uri: str | None = None) -> None:
+    """``mlflow.log_table`` of a column mapping into run ``run_id`` (shown in the UI's evaluation view)."""
+    _client(uri).log_table(run_id, data=dict(data), artifact_file=artifact_file)
+
+
+def log_artifacts(run_id: str, directory: str | Path, artifact_path: str | None = None, uri: str | None = None) -> None:
+    """Upload every file under ``directory`` to run ``run_id``."""
+    _client(uri).log_artifacts(run_id, str(directory), artifact_path)
+
+
+def metric_history(run_id: str, key: str, uri: str | None = None) -> list[tuple[int, float]]:
+    """``[(step, value), ...]`` of one metric of a run (``MlflowClient.get_metric_history``)."""
+    return [(int(m.step), float(m.value)) for m in _client(uri).get_metric_history(run_id, mlflow_key(key))]
+
+
+def start_run_in_experiment(experiment_id: str, run_name: str, tags: Mapping[str, Any] | None = None,
+                            uri: str | None = None) -> Run:
+    """Start a run in an existing experiment (e.g. a study's parent run beside its training runs)."""
+    from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
+
+    client = _client(uri)
+    all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "dvc_exp": os.environ.get("DVC_EXP_NAME"),
+                **(tags or {})}
+    created = client.create_run(experiment_id, tags={k: str(v) for k, v in all_tags.items() if v is not None},
+                                run_name=run_name)
+    return Run(client, created.info.run_id, experiment_id)
+
+
+def run_info(run_id: str, uri: str | None = None) -> dict[str, Any] | None:
+    """``{"run_id", "experiment_id", "status", "metrics", "params", "tags"}`` of a run (latest
+    metric values, MLflow keys), or None when the run does not exist in the store."""
+    from mlflow.exceptions import MlflowException
+
+    try:
+        run = _client(uri).get_run(run_id)
+    except MlflowException:
+        return None
+    return {
+        "run_id": run.info.run_id,
+        "experiment_id": run.info.experiment_id,
+        "status": run.info.status,
+        "metrics": dict(run.data.metrics),
+        "params": dict(run.data.params),
+        "tags": dict(run.data.tags),
+    }
+
+
+def metric_history(run_id: str, key: str, uri: str | None = None) -> list[tuple[int, float]]:
+    """Every logged ``(step, value)`` of metric ``key`` (project or MLflow spelling), by step."""
+    history = _client(uri).get_metric_history(run_id, mlflow_key(key))
+    return sorted((int(m.step), float(m.value)) for m in history)
+
+
+def set_run_tags(run_id: str, tags: Mapping[str, Any], uri: str | None = None) -> None:
+    """Set tags on an existing run (e.g. ``mlflow.parentRunId`` to nest it later)."""
+    Run(_client(uri), run_id).set_tags(tags)
+
+
+def log_artifacts(run_id: str, local_dir: str | Path, artifact_path: str | None = None, uri: str | None = None) -> None:
+    """Upload every file under ``local_dir`` to the run (missing directory: nothing)."""
+    if Path(local_dir).is_dir():
+        _client(uri).log_artifacts(run_id, str(local_dir), artifact_path)
+
+
+def log_table(run_id: str, data: Mapping[str, list], artifact_file: str, uri: str | None = None) -> None:
+    """Log a column mapping as a table artifact (shown by the MLflow UI's artifact view)."""
+    _client(uri).log_table(run_id, dict(data), artifact_file)

@@ -1,0 +1,339 @@
+"""Train and predict one entry of the ``models:`` section (what ``stages/train.py`` and
+``stages/predict.py`` call).
+
+Outputs of :func:`train_model` under ``<models_root>/<name>/``: ``checkpoint.pt`` (resume
+state of the last epoch), ``best.pt`` (weights of the best validation epoch + the model
+configuration), ``run.json`` (MLflow run id, epochs, parameters). :func:`predict_model`
+writes ``<predictions_root>/<name>/predictions.parquet``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from m3tr import tracking
+from m3tr.config import ConfigError, flatten, from_dict, load_yaml, to_dict
+from m3tr.io import write_json
+from m3tr.schema import write_table
+from m3tr.training.checkpoint import load_checkpoint
+from m3tr.training.config import (
+    ModelSpec,
+    PredictConfig,
+    TrainConfig,
+    model_section,
+    model_spec,
+    predict_config,
+    train_config,
+)
+from m3tr.training.data import MapDataset, MapTables, TablePaths, sensor_log_calibration
+from m3tr.training.ddp import DistContext, init_distributed
+from m3tr.training.predict import predict
+from m3tr.training.samplers import regime_pairs
+from m3tr.training.trainer import BEST, CHECKPOINT, Trainer, seed_everything
+
+log = logging.getLogger(__name__)
+
+#: ``(predictions, tables, sample_index, scenarios) -> {"val/mAP_C": ..., ...}``
+EvaluateFn = Callable[[pa.Table, MapTables, np.ndarray, list[str]], dict[str, float]]
+
+
+@dataclass(frozen=True)
+class Job:
+    """Everything one model's training needs, resolved from the parameters."""
+
+    name: str
+    spec: ModelSpec
+    model_raw: dict[str, Any]
+    train: TrainConfig
+    paths: TablePaths
+
+    @property
+    def model_config(self):
+        from m3tr.model.config import ModelConfig
+
+        return from_dict(ModelConfig, self.model_raw, f"model (method {self.spec.method!r}, model {self.name!r})")
+
+
+def resolve_job(name: str, params: str | Path | dict = "params.yaml", data_root: str | Path = "data") -> Job:
+    """Parse the parameters of model ``name`` (all sections strictly)."""
+    data = params if isinstance(params, dict) else load_yaml(params)
+    spec = model_spec(name, data)
+    datasets = data.get("datasets") or {}
+    if datasets and spec.dataset not in datasets:
+        raise ConfigError(f"models.{name}.dataset: {spec.dataset!r} is not in the datasets section {sorted(datasets)}")
+    job = Job(name, spec, model_section(spec, data), train_config(spec, data),
+              TablePaths.for_dataset(spec.dataset, data_root))
+    job.model_config  # noqa: B018  (parse now: bad model keys fail before any work)
+    return job
+
+
+def dataset_kwargs(model_cfg, cache_lidar: bool = False) -> dict[str, Any]:
+    """Which sensors the configured BEV encoder reads, for :class:`MapDataset`."""
+    lidar = model_cfg.bev_encoder == "lidar_bev"
+    return {
+        "lidar": lidar,
+        "cameras": model_cfg.bev_encoder == "camera_lss",
+        "calibration": sensor_log_calibration,
+        "lidar_range_m": tuple(model_cfg.pc_range_m) if lidar else None,
+        "cache_lidar": cache_lidar,
+    }
+
+
+def training_scenarios(spec: ModelSpec, tables: MapTables) -> list[str]:
+    if spec.regime == "no_prior":
+        return ["no_prior"]
+    return list(spec.scenarios) or list(tables.scenario_names)
+
+
+def eval_scenarios(spec: ModelSpec, tables: MapTables) -> list[str]:
+    """The scenarios a model is predicted and evaluated on (see :class:`ModelSpec`)."""
+    if spec.eval_scenarios:
+        return list(spec.eval_scenarios)
+    if spec.regime == "no_prior":
+        return list(tables.scenario_names)
+    return training_scenarios(spec, tables)
+
+
+def build_train_set(job: Job, tables: MapTables) -> MapDataset:
+    """The regime's (sample, scenario) pairs of the training split."""
+    train_idx = tables.split_samples("train", job.train.max_train_samples)
+    scen = training_scenarios(job.spec, tables)
+    s_local, k = regime_pairs(job.spec.regime, tables.defined[train_idx], tables.scenario_names, scen, job.train.seed)
+    ds = MapDataset(tables, train_idx[s_local], k, **dataset_kwargs(job.model_config, job.train.cache_lidar))
+    log.info("%s: %d training pairs (%d samples x scenarios %s, regime %s)", job.name, len(ds), len(train_idx),
+             scen, job.spec.regime)
+    return ds
+
+
+#: Source files whose code defines what a checkpoint means (model, losses, matching, data, loop).
+_CODE_ROOT = Path(__file__).resolve().parents[1]
+_CODE_FILES = ("model", "losses.py", "matching.py", "geometry.py", "training/data.py", "training/samplers.py",
+               "training/trainer.py")
+
+
+def code_fingerprint() -> str:
+    """MD5 over the sources that define the computation: a checkpoint written by other code
+    (e.g. before a change to the model) is not resumed."""
+    digest = hashlib.md5()
+    for name in _CODE_FILES:
+        path = _CODE_ROOT / name
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            digest.update(str(f.relative_to(_CODE_ROOT)).encode())
+            digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
+def fingerprint(job: Job) -> str:
+    """Identity of a training: model, train and spec parameters, the tables' contents and the code."""
+    train = {k: v for k, v in to_dict(job.train).items() if k not in ("num_workers", "log_every_steps", "device")}
+    blob = json.dumps({"model": job.model_raw, "train": train, "spec": to_dict(job.spec)}, sort_keys=True, default=str)
+    return hashlib.md5((blob + job.paths.fingerprint() + code_fingerprint()).encode()).hexdigest()
+
+
+def default_evaluate(job: Job, params: dict) -> EvaluateFn:
+    """Validation metrics through :mod:`m3tr.evaluation` (tables read once).
+
+    The returned function gives ``val/mAP_C`` and ``val/mAP`` (means over the scenarios)
+    and ``val/<scenario>/mAP_C``, ``val/<scenario>/mAP``. Evaluation parameters come from
+    the ``evaluate:`` section when it has an entry for the dataset, else the defaults with
+    the model's point dimensions.
+    """
+    from m3tr.evaluation.evaluate import EvalParams, evaluate_scenario
+    from m3tr.schema import read_table
+
+    eval_params = EvalParams(dims=job.model_config.point_dims)
+    if "evaluate" in params:
+        from m3tr.evaluation.config import EvaluateConfig
+
+        ecfg = from_dict(EvaluateConfig, params["evaluate"], "params:evaluate")
+        if job.spec.dataset in ecfg.dims:
+            eval_params = ecfg.params_for(job.spec.dataset)
+    gt = read_table(job.paths.instances, "instances")
+    scen_table = read_table(job.paths.scenarios, "scenarios")
+    ss_table = read_table(job.paths.scenario_samples, "scenario_samples")
+
+    def evaluate(predictions: pa.Table, tables: MapTables, sample_index: np.ndarray, scenarios: list[str]):
+        samples = [str(s) for s in tables.sample_ids[sample_index]]
+        out: dict[str, float] = {}
+        per: dict[str, list[float]] = {"mAP_C": [], "mAP": []}
+        for scen in scenarios:
+            res = evaluate_scenario(gt, predictions, scen_table, ss_table, scen, eval_params, samples=samples)
+            values = {"mAP_C": res["completion"]["mAP"], "mAP": res["all"]["mAP"]}
+            for key, value in values.items():
+                if value is not None:
+                    out[f"val/{scen}/{key}"] = float(value)
+                    per[key].append(float(value))
+        out.update({f"val/{k}": float(np.mean(v)) for k, v in per.items() if v})
+        return out
+
+    return evaluate
+
+
+def make_validator(job: Job, tables: MapTables, evaluate: EvaluateFn | None, params: dict):
+    """``(model, epoch) -> metrics`` on the val split under the model's eval scenarios."""
+    if job.train.val_every_epochs == 0 or not (tables.split == "val").any():
+        return None
+    evaluate = evaluate or default_evaluate(job, params)
+    val_idx = tables.split_samples("val", job.train.val_max_samples)
+    scen = eval_scenarios(job.spec, tables)
+    kwargs = dataset_kwargs(job.model_config, job.train.cache_lidar)
+
+    def validate(model, epoch: int) -> dict[str, float]:
+        device = next(model.parameters()).device
+        preds = predict(model, tables, val_idx, scen, job.spec.uses_prior, device,
+                        batch_size=job.train.batch_size, dataset_kwargs=kwargs, progress=False)
+        return evaluate(preds, tables, val_idx, scen)
+
+    return validate
+
+
+def train_model(
+    name: str,
+    params: str | Path | dict = "params.yaml",
+    data_root: str | Path = "data",
+    models_root: str | Path = "models",
+    track: bool = True,
+    evaluate: EvaluateFn | None = None,
+    on_step: Callable[[int], None] | None = None,
+    ctx: DistContext | None = None,
+) -> dict[str, Any]:
+    """Train model ``name`` of the ``models:`` section (resuming a matching checkpoint).
+
+    Args:
+        name: key of the ``models:`` section.
+        params: params.yaml path or mapping.
+        data_root: where ``labels/``, ``split/``, ``scenarios/`` are.
+        models_root: outputs go to ``<models_root>/<name>/``.
+        track: log to MLflow (rank 0 only).
+        evaluate: validation metrics function (default: :func:`default_evaluate`).
+        on_step: hook called after every optimizer step.
+        ctx: DDP context (default: from the ``torchrun`` environment).
+
+    Returns:
+        The content of ``run.json`` (also written, by rank 0) plus ``step_losses`` (the
+        loss of every optimizer step of this call).
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    job = resolve_job(name, data, data_root)
+    ctx = ctx or init_distributed(job.train.device)
+    out_dir = Path(models_root) / name
+    model_cfg = job.model_config
+    tables = MapTables(job.paths, model_cfg.num_points, model_cfg.point_dims)
+    train_set = build_train_set(job, tables)
+    fp = fingerprint(job)
+
+    from m3tr.model import build_model
+
+    seed_everything(job.train.seed)
+    model, criterion = build_model(model_cfg)
+    config = {"name": name, "model": job.model_raw, "train": to_dict(job.train), "spec": to_dict(job.spec)}
+    run = tracking.Run.disabled()
+    if track and ctx.is_main:
+        resume_id = None
+        ckpt = out_dir / CHECKPOINT
+        if ckpt.is_file():
+            state = load_checkpoint(ckpt)
+            if state.get("fingerprint") == fp:
+                resume_id = state.get("run_id")
+        s = job.spec
+        run = tracking.start_run(
+            s.dataset, name,
+            tags={"method": s.method, "regime": s.regime, "scenario": ",".join(training_scenarios(s, tables)),
+                  "model_name": name},
+            params={"model": job.model_raw, "train": to_dict(job.train), "spec": to_dict(s)},
+            resume_run_id=resume_id,
+        )
+    trainer = Trainer(model, criterion, train_set, job.train, out_dir, ctx=ctx,
+                      validate=make_validator(job, tables, evaluate, data),
+                      run=run, fingerprint=fp, config=config, on_step=on_step)
+    try:
+        result = trainer.fit()
+    except BaseException:
+        run.end("KILLED")
+        raise
+    summary = {
+        "model": name,
+        "run_id": run.run_id,
+        "tracking_uri": tracking.tracking_uri() if run.enabled else None,
+        "experiment": tracking.experiment_name(job.spec.dataset) if run.enabled else None,
+        "method": job.spec.method,
+        "regime": job.spec.regime,
+        "dataset": job.spec.dataset,
+        "train_scenarios": training_scenarios(job.spec, tables),
+        "eval_scenarios": eval_scenarios(job.spec, tables),
+        "epochs": job.train.epochs,
+        "global_step": result.global_step,
+        "train_pairs": len(train_set),
+        "world_size": ctx.world_size,
+        "best_epoch": result.best_epoch,
+        "best_value": result.best_value,
+        "best_metric": f"val/{job.train.best_metric}",
+        "history": result.history,
+        "params": flatten(config),
+    }
+    if ctx.is_main:
+        write_json(out_dir / "run.json", _jsonable(summary))
+    summary["step_losses"] = result.step_losses
+    if ctx.is_main:
+        write_json(out_dir / "config.json", _jsonable(config))
+        run.log_artifact(out_dir / "config.json")
+        run.log_artifact(out_dir / BEST, "checkpoints")
+        run.log_artifact(out_dir / "run.json")
+        run.end()
+    return summary
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
+
+
+def load_trained(model_dir: str | Path, which: str = "best", device: str | torch.device = "cpu"):
+    """Rebuild a trained model from ``best.pt`` / ``checkpoint.pt``: ``(model, config dict)``."""
+    from m3tr.model import build_model
+    from m3tr.model.config import ModelConfig
+
+    path = Path(model_dir) / (BEST if which == "best" else CHECKPOINT)
+    state = load_checkpoint(path, map_location=device)
+    config = state["config"]
+    model, _ = build_model(from_dict(ModelConfig, config["model"], f"{path}:config.model"))
+    model.load_state_dict(state["model"])
+    return model.to(device).eval(), config
+
+
+def predict_model(
+    name: str,
+    params: str | Path | dict = "params.yaml",
+    data_root: str | Path = "data",
+    models_root: str | Path = "models",
+    predictions_root: str | Path = "predictions",
+) -> Path:
+    """Write ``<predictions_root>/<name>/predictions.parquet`` for every eval scenario of the model.
+
+    The model is rebuilt from its checkpoint's own configuration; the parameters give the
+    ``predict:`` section and the model's dataset and scenarios.
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    pcfg: PredictConfig = predict_config(data)
+    job = resolve_job(name, data, data_root)
+    device = torch.device("cuda" if pcfg.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if pcfg.device == "auto" else pcfg.device))
+    model, config = load_trained(Path(models_root) / name, pcfg.checkpoint, device)
+    model_cfg = model.cfg
+    tables = MapTables(job.paths, model_cfg.num_points, model_cfg.point_dims)
+    idx = tables.split_samples(pcfg.split, pcfg.max_samples)
+    scen = eval_scenarios(job.spec, tables)
+    table = predict(model, tables, idx, scen, job.spec.uses_prior, device, pcfg.batch_size, pcfg.score_threshold,
+                    dataset_kwargs(model_cfg, cache_lidar=False))
+    out = Path(predictions_root) / name / "predictions.parquet"
+    write_table(table, out, "predictions")
+    log.info("%s: %d predictions for %d samples x %d scenarios -> %s", name, table.num_rows, len(idx), len(scen), out)
+    return out

@@ -1,0 +1,65 @@
+"""MLflow tracking of a tiny training: run, parameters, per-epoch metrics, artifacts, nesting."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+
+from m3tr import tracking
+from m3tr.training import pipeline
+from training_world import make_world
+
+
+def test_mlflow_key_and_default_location(tmp_path, monkeypatch):
+    assert tracking.mlflow_key("val/AP_C/divider_solid@1.0m") == "val/AP_C/divider_solid_at_1.0m"
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    (tmp_path / "sub").mkdir()
+    monkeypatch.chdir(tmp_path / "sub")
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve()}/mlflow.db"
+    assert tracking.artifact_root() == (tmp_path.resolve() / "mlruns").as_uri()
+    queued = tmp_path / ".dvc" / "tmp" / "exps" / "tmpab12" / "sub"
+    queued.mkdir(parents=True)
+    (queued.parent / "dvc.yaml").write_text("stages: {}\n")
+    assert tracking.repo_root(queued) == tmp_path.resolve()  # queued experiments log into the repository
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:////elsewhere/x.db")
+    assert tracking.tracking_uri() == "sqlite:////elsewhere/x.db"
+
+
+def test_tiny_training_is_found_by_search_runs(tmp_path, monkeypatch):
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("DVC_EXP_NAME", "exp-tiny")
+    parent = tracking.start_run("tiny", "repro", params={"pipeline": {"profile": "tiny"}})
+    monkeypatch.setenv(tracking.PARENT_RUN_ENV, parent.run_id)
+    params = copy.deepcopy(make_world(tmp_path / "world"))
+    params["train"].update(epochs=2, max_steps_per_epoch=2, val_every_epochs=1)
+    out = pipeline.train_model("m3tr_expert", params, tmp_path / "world" / "data", tmp_path / "models")
+
+    run_json = json.loads((tmp_path / "models" / "m3tr_expert" / "run.json").read_text())
+    assert run_json["run_id"] == out["run_id"] and run_json["epochs"] == 2
+    mlflow.set_tracking_uri(uri)
+    runs = mlflow.search_runs(experiment_names=["m3tr/tiny"], filter_string="tags.method = 'm3tr'")
+    assert len(runs) == 1
+    run = runs.iloc[0]
+    assert run.run_id == out["run_id"] and run.status == "FINISHED"
+    assert run["params.train.lr"] == "0.0006" and run["params.model.point_encoder"] == "C"
+    assert run["params.spec.regime"] == "expert"
+    assert run["tags.scenario"] == "ego_lane_masked" and run["tags.dvc_exp"] == "exp-tiny"
+    assert run["tags.dataset"] == "tiny" and run["tags.mlflow.parentRunId"] == parent.run_id
+    client = MlflowClient(uri)
+    for key in ("train/epoch_loss", "val/mAP_C", "val/ego_lane_masked/mAP_C"):
+        history = client.get_metric_history(out["run_id"], key)
+        assert [m.step for m in history] == [1, 2], key
+        assert all(0.0 <= m.value <= 1.0 for m in history) or key == "train/epoch_loss"
+    assert len(client.get_metric_history(out["run_id"], "train/loss_cls")) == 4  # per step
+    assert [a.path for a in client.list_artifacts(out["run_id"], "checkpoints")] == ["checkpoints/best.pt"]
+    assert {a.path for a in client.list_artifacts(out["run_id"])} >= {"config.json", "run.json"}
+    # the evaluate stage adds test metrics to the same run later
+    tracking.log_metrics_to_run(out["run_id"], {"test/mAP_C": 0.25})
+    assert client.get_run(out["run_id"]).data.metrics["test/mAP_C"] == pytest.approx(0.25)

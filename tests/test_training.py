@@ -1,0 +1,295 @@
+"""Training: regimes, data, trainer resume, DDP equivalence, prediction tables, parameters."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from m3tr.config import ConfigError
+from m3tr.training import pipeline
+from m3tr.training.config import METHOD_PRESETS, TrainConfig, load_models, model_section, model_spec, train_config
+from m3tr.training.data import MapDataset, MapTables, TablePaths, collate
+from m3tr.training.samplers import EpochSampler, regime_pairs
+from m3tr.training.trainer import lr_factor, param_groups
+from training_world import SCENARIOS, TRAIN, ddp_worker, make_world
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world")
+    return root, make_world(root)
+
+
+@pytest.fixture(scope="module")
+def tables(world):
+    root, _ = world
+    return MapTables(TablePaths.for_dataset("tiny", root / "data"), num_points=6, point_dims=3)
+
+
+# ---------------------------------------------------------------- regimes / samplers
+def _pairs(tables, regime, scenarios):
+    idx = tables.split_samples("train")
+    s, k = regime_pairs(regime, tables.defined[idx], tables.scenario_names, scenarios, seed=3)
+    return [(str(tables.sample_ids[idx[i]]), tables.scenario_names[j]) for i, j in zip(s, k)]
+
+
+def test_generalist_epoch_shows_every_sample_under_every_defined_scenario_once(tables):
+    pairs = _pairs(tables, "generalist", tables.scenario_names)
+    sampler = EpochSampler(len(pairs), shuffle=True, seed=0)
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        seen = [pairs[i] for i in sampler]
+        expected = {(s, c) for s in TRAIN for c in SCENARIOS if not (s == "s1" and c == "ego_lane_masked")}
+        assert len(seen) == len(expected) == 11
+        assert set(seen) == expected
+    # shuffled, and differently per epoch
+    sampler.set_epoch(0)
+    first = list(sampler)
+    sampler.set_epoch(1)
+    assert first != list(sampler) and first != sorted(first)
+
+
+def test_naive_generalist_shows_each_sample_under_exactly_one_scenario(tables):
+    pairs = _pairs(tables, "generalist_naive", ["ego_lane_masked", "boundaries_only"])
+    samples = [s for s, _ in pairs]
+    assert sorted(samples) == sorted(TRAIN)  # each exactly once
+    assert {c for _, c in pairs} == {"ego_lane_masked", "boundaries_only"}  # parts are disjoint and both used
+    assert ("s1", "ego_lane_masked") not in pairs  # undefined pair never used
+
+
+def test_expert_and_no_prior_pairs(tables):
+    assert sorted(_pairs(tables, "expert", ["ego_lane_masked"])) == [(s, "ego_lane_masked") for s in ("s0", "s2", "s3")]
+    assert sorted(_pairs(tables, "no_prior", [])) == [(s, "no_prior") for s in TRAIN]
+    with pytest.raises(ValueError, match="exactly one"):
+        _pairs(tables, "expert", ["ego_lane_masked", "no_prior"])
+    with pytest.raises(ValueError, match="not in the scenario cache"):
+        _pairs(tables, "expert", ["no_dividers"])
+
+
+def test_sampler_shards_are_disjoint_cover_the_epoch_and_resume_mid_epoch():
+    n, world = 11, 2
+    shards = [EpochSampler(n, seed=5, rank=r, world_size=world) for r in range(world)]
+    for s in shards:
+        s.set_epoch(4)
+    got = [list(s) for s in shards]
+    assert len(got[0]) == len(got[1]) == 6  # padded to equal length
+    assert set(got[0]) | set(got[1]) == set(range(n))
+    order = shards[0].epoch_indices(4)
+    assert got[0] == order[0::2].tolist() and got[1] == order[1::2].tolist()
+    shards[0].set_epoch(4, start=3)
+    assert list(shards[0]) == got[0][3:] and len(shards[0]) == 3
+
+
+# ---------------------------------------------------------------- data
+def test_tables_resample_gt_and_fill_prior_from_the_scenario_cache(tables):
+    s = int(np.nonzero(tables.sample_ids == "s0")[0][0])
+    lo, hi = tables.offsets[s], tables.offsets[s + 1]
+    assert hi - lo == 6 and tables.points.shape[1:] == (6, 3)
+    line = tables.points[lo]  # divider_dashed of s0: x from -28 to 28, equally spaced
+    np.testing.assert_allclose(line[:, 0], np.linspace(-28, 28, 6), atol=1e-4)
+    crossing = tables.points[hi - 1]  # closed polygon: first point not repeated
+    assert tables.closed[hi - 1] and not np.allclose(crossing[0], crossing[-1])
+    k = tables.scenario_names.index("boundaries_only")
+    assert tables.in_prior[k, lo:hi].tolist() == [False, False, True, True, False, False]
+    k = tables.scenario_names.index("ego_lane_masked")
+    assert tables.in_prior[k, lo:hi].tolist() == [False, True, False, True, False, True]
+    assert not tables.in_prior[tables.scenario_names.index("no_prior")].any()
+
+
+def test_n_fold_dataset_indexes_without_copying(tables):
+    pairs = regime_pairs("generalist", tables.defined, tables.scenario_names, tables.scenario_names)
+    ds = MapDataset(tables, *pairs, lidar=True, cache_lidar=True)
+    a, b = ds[0], ds[1]  # same sample, two scenarios
+    assert a["sample_id"] == b["sample_id"] and a["scenario"] != b["scenario"]
+    assert np.shares_memory(a["gt_points"].numpy(), tables.points)
+    assert a["lidar_points"] is b["lidar_points"]  # cached once per sample
+    with pytest.raises(ValueError, match="not defined"):
+        MapDataset(tables, np.array([1]), np.array([tables.scenario_names.index("ego_lane_masked")]))
+
+
+def test_collate_follows_the_batch_contract(tables):
+    ds = MapDataset(tables, np.array([0, 2]), np.array([1, 1]), lidar_range_m=(-30, -15, -5, 30, 15, 3))
+    batch = collate([ds[0], ds[1]])
+    assert batch["sample_id"] == ["s0", "s2"] and batch["scenario"] == ["boundaries_only"] * 2
+    for i in range(2):
+        m = batch["gt_labels"][i].shape[0]
+        assert batch["gt_labels"][i].dtype == torch.int64
+        assert batch["gt_points"][i].shape == (m, 6, 3) and batch["gt_points"][i].dtype == torch.float32
+        assert batch["gt_closed"][i].dtype == torch.bool and batch["gt_in_prior"][i].shape == (m,)
+        pts = batch["lidar_points"][i]
+        assert pts.shape[1] == 4 and pts.dtype == torch.float32 and (pts[:, 3] == 200).any()
+
+
+# ---------------------------------------------------------------- parameters
+def test_models_section_is_strict_and_presets_override_the_model_section(world):
+    _, params = world
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_models({"models": {"x": {"method": "m3tr", "regime": "expert", "scenarios": ["no_prior"], "typo": 1}}})
+    with pytest.raises(ConfigError, match="needs regime 'no_prior'"):
+        load_models({"models": {"x": {"method": "maptrv2", "regime": "expert", "scenarios": ["no_prior"]}}})
+    with pytest.raises(ConfigError, match="exactly one scenario"):
+        load_models({"models": {"x": {"method": "m3tr", "regime": "expert"}}})
+    with pytest.raises(ConfigError, match="unknown model"):
+        model_spec("nope", params)
+    for method, preset in METHOD_PRESETS.items():
+        spec = load_models({"models": {"x": {"method": method, "regime": "no_prior" if method == "maptrv2" else "generalist"}}})["x"]
+        raw = model_section(spec, params)
+        assert {k: raw[k] for k in preset} == preset and raw["embed_dim"] == params["model"]["embed_dim"]
+    spec = load_models({"models": {"x": {"method": "m3tr", "regime": "generalist", "train": {"epochs": 7}}}})["x"]
+    assert train_config(spec, params).epochs == 7
+    with pytest.raises(ConfigError, match="unknown key"):
+        train_config(load_models({"models": {"x": {"method": "m3tr", "regime": "generalist", "train": {"epoch": 7}}}})["x"], params)
+
+
+def test_lr_schedule_and_backbone_group():
+    cfg = TrainConfig(warmup_steps=10, warmup_start_factor=0.25, min_lr_ratio=0.01, backbone_prefixes=("enc.trunk",))
+    assert lr_factor(0, 100, cfg) == pytest.approx(0.25)
+    assert lr_factor(10, 100, cfg) == pytest.approx(1.0)
+    assert lr_factor(55, 100, cfg) == pytest.approx(0.01 + 0.99 * 0.5)
+    assert lr_factor(100, 100, cfg) == pytest.approx(0.01)
+    model = torch.nn.ModuleDict({"enc": torch.nn.ModuleDict({"trunk": torch.nn.Linear(2, 2)}), "head": torch.nn.Linear(2, 2)})
+    groups = {g["name"]: g for g in param_groups(model, cfg)}
+    assert groups["backbone"]["lr"] == pytest.approx(cfg.lr * 0.1) and len(groups["backbone"]["params"]) == 2
+    assert groups["default"]["lr"] == pytest.approx(cfg.lr) and len(groups["default"]["params"]) == 2
+
+
+# ---------------------------------------------------------------- training
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def _assert_same_weights(a, b, atol=0.0):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=atol, rtol=0), k
+
+
+class _Kill(RuntimeError):
+    pass
+
+
+def test_killed_training_resumes_to_the_same_weights(world, tmp_path, monkeypatch):
+    root, params = world
+    params = copy.deepcopy(params)
+    params["model"]["dropout"] = 0.1  # random streams must be restored too
+    params["train"].update(epochs=2, checkpoint_every_steps=2, batch_size=2)
+    name = "m3tr_generalist"  # 11 pairs: 6 steps per epoch
+    ref = pipeline.train_model(name, params, root / "data", tmp_path / "ref", track=False)
+
+    def kill_at(step):
+        def hook(s):
+            if s == step:
+                raise _Kill(f"killed after step {s}")
+        return hook
+
+    with pytest.raises(_Kill):  # killed mid-epoch 2: last checkpoint is step 8
+        pipeline.train_model(name, params, root / "data", tmp_path / "run", track=False, on_step=kill_at(9))
+    state = torch.load(tmp_path / "run" / name / "checkpoint.pt", weights_only=False)
+    assert (state["epoch"], state["global_step"], state["position"]) == (1, 8, 4)
+    out = pipeline.train_model(name, params, root / "data", tmp_path / "run", track=False)
+    assert out["global_step"] == ref["global_step"] == 12
+    assert out["step_losses"] == ref["step_losses"][8:]
+    _assert_same_weights(_weights(tmp_path / "ref" / name / "checkpoint.pt"), _weights(tmp_path / "run" / name / "checkpoint.pt"))
+    # a finished training with the same parameters and data does not train again
+    again = pipeline.train_model(name, params, root / "data", tmp_path / "run", track=False)
+    assert again["step_losses"] == [] and again["global_step"] == 12
+    # other code (e.g. a changed model) or another configuration start afresh
+    monkeypatch.setattr(pipeline, "code_fingerprint", lambda: "other code")
+    assert len(pipeline.train_model(name, params, root / "data", tmp_path / "run", track=False)["step_losses"]) == 12
+    params["train"]["lr"] = 1e-4
+    fresh = pipeline.train_model(name, params, root / "data", tmp_path / "run", track=False)
+    assert len(fresh["step_losses"]) == 12
+
+
+def test_ddp_two_gloo_processes_match_single_process(world, tmp_path):
+    root, params = world
+    params = copy.deepcopy(params)
+    params["train"].update(epochs=1, batch_size=1, grad_accum_steps=1)
+    name = "m3tr_generalist_2"  # 8 pairs
+    torch.multiprocessing.spawn(ddp_worker, args=(2, str(root / "data"), str(tmp_path), params, name), nprocs=2, join=True)
+    ddp = [json.loads((tmp_path / f"rank{r}.json").read_text())["step_losses"] for r in range(2)]
+    assert ddp[0] == ddp[1]  # every rank logs the same (all-reduced) loss
+    single_params = copy.deepcopy(params)
+    single_params["train"]["grad_accum_steps"] = 2
+    single = pipeline.train_model(name, single_params, root / "data", tmp_path / "single", track=False)
+    assert len(ddp[0]) == len(single["step_losses"]) == 4  # 8 pairs: 4 steps of 2
+    np.testing.assert_allclose(ddp[0], single["step_losses"], rtol=1e-5)
+    # parameters agree; BatchNorm running statistics are rank 0's (DDP broadcasts its buffers)
+    params_only = lambda sd: {k: v for k, v in sd.items() if "running_" not in k and "num_batches" not in k}  # noqa: E731
+    _assert_same_weights(params_only(_weights(tmp_path / "models_ddp" / name / "checkpoint.pt")),
+                         params_only(_weights(tmp_path / "single" / name / "checkpoint.pt")), atol=1e-5)
+
+
+# ---------------------------------------------------------------- prediction
+def test_predict_writes_every_eval_scenario(world, tmp_path):
+    root, params = world
+    params = copy.deepcopy(params)
+    params["train"].update(epochs=1, max_steps_per_epoch=1)
+    for name in ("maptrv2", "m3tr_expert"):
+        pipeline.train_model(name, params, root / "data", tmp_path / "models", track=False)
+        path = pipeline.predict_model(name, params, root / "data", tmp_path / "models", tmp_path / "pred")
+        table = pq.read_table(path).to_pandas()
+        q = params["model"]["num_queries"]
+        if name == "maptrv2":  # no prior: one run per sample, written under every defined scenario
+            counts = table.groupby(["sample_id", "scenario"]).size()
+            assert set(counts.index) == {(s, c) for s in ("s4", "s5") for c in SCENARIOS} and (counts == q).all()
+            for s in ("s4", "s5"):
+                a = table[(table.sample_id == s) & (table.scenario == "no_prior")]
+                b = table[(table.sample_id == s) & (table.scenario == "boundaries_only")]
+                np.testing.assert_array_equal(a.score.to_numpy(), b.score.to_numpy())
+            assert not table.from_prior_query.any()
+        else:  # expert: its own scenario only; prior elements come from prior queries
+            assert set(table.scenario) == {"ego_lane_masked"} and len(table) == 2 * q
+            assert table.groupby("sample_id").from_prior_query.sum().tolist() == [3, 3]
+        assert all(len(p) == params["model"]["num_points"] for p in table.points)
+
+
+def test_cameras_are_padded_to_one_size_with_their_calibration(tmp_path, tables):
+    import pyarrow as pa
+    import pyarrow.feather as feather
+    from PIL import Image
+
+    from m3tr.training.data import sensor_log_calibration
+
+    log_dir = tmp_path / "train" / "log0"
+    names = ["ring_front_center", "ring_side_left"]
+    sizes = {"ring_front_center": (40, 30), "ring_side_left": (30, 40)}  # (height, width): one portrait
+    paths = []
+    for n in names:
+        d = log_dir / "sensors" / "cameras" / n
+        d.mkdir(parents=True)
+        h, w = sizes[n]
+        Image.fromarray(np.full((h, w, 3), 255, np.uint8)).save(d / "1.jpg")
+        paths.append(str(d / "1.jpg"))
+    (log_dir / "calibration").mkdir()
+    feather.write_feather(pa.table({"sensor_name": names, "qw": [1.0, 1.0], "qx": [0.0, 0.0], "qy": [0.0, 0.0],
+                                    "qz": [0.0, 0.0], "tx_m": [1.5, 0.5], "ty_m": [0.0, 0.9], "tz_m": [1.6, 1.6]}),
+                          log_dir / "calibration" / "egovehicle_SE3_sensor.feather")
+    feather.write_feather(pa.table({"sensor_name": names, "fx_px": [20.0, 21.0], "fy_px": [20.0, 21.0],
+                                    "cx_px": [15.0, 20.0], "cy_px": [20.0, 15.0], "height_px": [40, 30],
+                                    "width_px": [30, 40]}), log_dir / "calibration" / "intrinsics.feather")
+    t = copy.copy(tables)
+    t.camera_names = [names] * len(tables.sample_ids)
+    t.camera_paths = [paths] * len(tables.sample_ids)
+    item = MapDataset(t, np.array([0]), np.array([0]), lidar=False, cameras=True, calibration=sensor_log_calibration)[0]
+    assert item["images"].shape == (2, 3, 40, 40)
+    assert item["images"][0, :, :, :30].min() > 0.95 and item["images"][0, :, :, 30:].max() == 0  # padded right
+    assert item["images"][1, :, :30].min() > 0.95 and item["images"][1, :, 30:].max() == 0  # padded below
+    assert item["intrinsics"][1, 0, 2] == 20.0 and item["ego_from_camera"][1, 1, 3] == pytest.approx(0.9)
+
+
+def test_read_lidar_turns_nuscenes_sweeps_into_the_label_frame(tmp_path):
+    """A nuScenes sweep (x right, y forward) is read in the label frame (x forward, y left)."""
+    from m3tr.training.data import read_lidar
+
+    path = tmp_path / "sweep.pcd.bin"
+    np.array([[1.0, 5.0, 0.5, 7.0, 0.0]], dtype=np.float32).tofile(path)
+    np.testing.assert_allclose(read_lidar(path), [[5.0, -1.0, 0.5, 7.0]])
+    (tmp_path / "bad.bin").write_bytes(b"\x00" * 8)
+    with pytest.raises(ValueError, match="bad.bin"):
+        read_lidar(tmp_path / "bad.bin")
