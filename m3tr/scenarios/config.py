@@ -1,0 +1,39 @@
+"""Typed configuration of the ``scenarios`` stage (``params.yaml`` section ``scenarios:``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from m3tr.constants import SCENARIOS, check_scenarios
+
+
+@dataclass(frozen=True)
+class ScenariosConfig:
+    """The ``scenarios:`` section.
+
+    Attributes:
+        names: scenarios to build (ids of :data:`m3tr.constants.SCENARIOS`); an unknown
+            name is an error listing the known ones.
+        ego_scenarios: ``auto`` builds ``ego_lane_masked`` / ``ego_road_masked`` only for
+            datasets where some sample has an ego lanelet (AV2-style, not nuScenes-style);
+            ``on`` always builds them (undefined where no lanelet matched); ``off`` never.
+        mask_distance_m: a boundary (crossing) is masked in the ego scenarios when a masked
+            divider (divider, centerline or boundary) lies within this distance of it.
+        mask_boundaries_by_lanelet: in the ego scenarios also mask boundaries whose
+            ``lanelet_ids`` meet the ego lane/road set (off: the distance rule alone).
+    """
+
+    names: tuple[str, ...] = SCENARIOS
+    ego_scenarios: Literal["auto", "on", "off"] = "auto"
+    mask_distance_m: float = 0.5
+    mask_boundaries_by_lanelet: bool = False
+
+    def __post_init__(self):
+        check_scenarios(self.names, "names")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError(f"names: duplicate scenario(s) in {list(self.names)}")
+        if not self.names:
+            raise ValueError("names: expected at least one scenario")
+        if self.mask_distance_m < 0:
+            raise ValueError(f"mask_distance_m: expected >= 0, got {self.mask_distance_m}")

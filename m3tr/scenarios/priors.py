@@ -1,0 +1,261 @@
+"""Map-prior scenarios: which ground-truth instances of a sample are in the prior, which are masked.
+
+A scenario takes the full ground-truth map of a sample and masks semantically coherent
+elements, the way real map changes do (M3TR, Immel et al., ICCV 2025, Sec. 3):
+
+* class scenarios keep exactly the classes of :data:`PRIOR_CLASSES` (nothing else is
+  dropped as a side effect);
+* ``ego_lane_masked`` / ``ego_road_masked`` mask the dividers and centerlines built from a
+  lanelet of the sample's ego lane (``samples.ego_lane_lanelet_ids``) or ego road
+  (``samples.ego_road_lanelet_ids``), the ego lanelet always included; then every boundary
+  within ``distance_m`` of a masked divider; then every crossing within ``distance_m`` of a
+  masked divider, centerline or boundary. With ``boundaries_by_lanelet`` a boundary whose
+  ``lanelet_ids`` meet the ego set is masked directly as well (label stages that drop
+  dividers near boundaries leave the distance rule little to find). A sample without an ego lanelet has these
+  scenarios *undefined* (``scenario_samples.defined = False``), never "everything masked".
+
+Everything is computed for all samples at once: the class scenarios and the lanelet
+matching are polars joins; the distance tests run in one :class:`shapely.STRtree` query
+over the geometries of all samples, each sample shifted to its own cell of a 1 km grid so
+that elements of different samples never meet.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import shapely
+
+from m3tr.constants import CLASSES, CLASS_SCENARIOS, DIVIDER_CLASSES, EGO_SCENARIOS, MapClass, Scenario, check_scenarios
+
+log = logging.getLogger(__name__)
+
+_ALL = frozenset(CLASSES)
+#: Classes kept in the prior by each class scenario.
+PRIOR_CLASSES: dict[str, frozenset[str]] = {
+    Scenario.BOUNDARIES_ONLY.value: frozenset({MapClass.BOUNDARY.value}),
+    Scenario.CENTERLINES_ONLY.value: frozenset({MapClass.CENTERLINE.value}),
+    Scenario.NO_PRIOR.value: frozenset(),
+    Scenario.NO_CENTERLINES.value: _ALL - {MapClass.CENTERLINE.value},
+    Scenario.NO_PED_CROSSINGS.value: _ALL - {MapClass.PED_CROSSING.value},
+    Scenario.NO_BOUNDARIES.value: _ALL - {MapClass.BOUNDARY.value},
+    Scenario.NO_DIVIDERS.value: _ALL - set(DIVIDER_CLASSES),
+}
+assert set(PRIOR_CLASSES) == set(CLASS_SCENARIOS)
+
+#: Ego scenario -> column of ``samples`` holding its lanelet set.
+EGO_LANELET_COLUMNS: dict[str, str] = {
+    Scenario.EGO_LANE_MASKED.value: "ego_lane_lanelet_ids",
+    Scenario.EGO_ROAD_MASKED.value: "ego_road_lanelet_ids",
+}
+
+#: Spacing (metres) of the grid on which samples' ego frames are laid out for the tree query.
+_SAMPLE_CELL_M = 1000.0
+_SAMPLES_PER_ROW = 1024
+_LANE_CLASSES = DIVIDER_CLASSES + (MapClass.CENTERLINE.value,)
+
+
+@dataclass
+class ScenarioResult:
+    """Output of :func:`build_scenarios`.
+
+    Attributes:
+        scenarios: ``scenarios`` table (sample x scenario x instance, defined pairs only).
+        scenario_samples: ``scenario_samples`` table (every sample x scenario).
+        names: the scenarios built, in order.
+    """
+
+    scenarios: pa.Table
+    scenario_samples: pa.Table
+    names: list[str]
+
+
+def dataset_scenarios(samples: pa.Table, names, ego_scenarios: str = "auto") -> list[str]:
+    """The scenarios a dataset gets: ``names`` without the ego ones where they do not apply.
+
+    With ``ego_scenarios="auto"`` the ego scenarios are dropped when no sample has an ego
+    lanelet (nuScenes-style datasets), leaving :data:`CLASS_SCENARIOS`; ``"off"`` always
+    drops them, ``"on"`` always keeps them.
+    """
+    names = check_scenarios(names, "scenarios.names")
+    if ego_scenarios == "on":
+        return names
+    has_ego = samples.num_rows > 0 and samples.column("ego_lanelet_id").null_count < samples.num_rows
+    if ego_scenarios == "off" or not has_ego:
+        dropped = [n for n in names if n in EGO_SCENARIOS]
+        if dropped:
+            log.info("ego scenarios %s not built (ego_scenarios=%s, ego lanelets present: %s)",
+                     dropped, ego_scenarios, has_ego)
+        return [n for n in names if n not in EGO_SCENARIOS]
+    return names
+
+
+def _gather_index(offsets: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat value indices of list rows ``rows`` and, for each, its position in ``rows``."""
+    lens = offsets[rows + 1] - offsets[rows]
+    owner = np.repeat(np.arange(rows.size), lens)
+    starts = np.repeat(offsets[rows] - (np.cumsum(lens) - lens), lens)
+    return starts + np.arange(lens.sum()), owner
+
+
+def sample_codes(instances: pa.Table) -> np.ndarray:
+    """(N,) int64: a dense 0-based index of each instance row's sample id."""
+    return pl.from_arrow(instances.column("sample_id")).rank("dense").to_numpy().astype(np.int64) - 1
+
+
+def instance_geometries(instances: pa.Table, sample_index: np.ndarray) -> np.ndarray:
+    """Shapely geometries (x, y) of instances, each sample on its own cell of a 1 km grid.
+
+    Args:
+        instances: ``instances`` table (``cls, points, closed``), N rows.
+        sample_index: (N,) int, the index of each row's sample (sets its grid cell).
+
+    Returns:
+        (N,) object array: ``Polygon`` for closed crossings, closed ``LinearRing`` for other
+        closed elements, ``LineString`` otherwise, ``Point`` for single points, ``None``
+        for instances without points.
+    """
+    points = instances.column("points").combine_chunks()
+    offsets = np.asarray(points.offsets)
+    xyz = np.asarray(points.values.flatten(), dtype=np.float64).reshape(-1, 3)
+    cell = np.column_stack([sample_index % _SAMPLES_PER_ROW, sample_index // _SAMPLES_PER_ROW]) * _SAMPLE_CELL_M
+    n = np.diff(offsets)
+    cls = np.asarray(instances.column("cls").to_numpy(zero_copy_only=False))
+    closed = np.asarray(instances.column("closed").to_numpy(zero_copy_only=False), dtype=bool)
+    geoms = np.full(instances.num_rows, None, dtype=object)
+    polygon = closed & (n >= 3) & (cls == MapClass.PED_CROSSING.value)
+    ring = closed & (n >= 3) & ~polygon
+    line = ~polygon & ~ring & (n >= 2)
+    point = n == 1
+    for mask, build in (
+        (polygon, lambda c, i: shapely.polygons(shapely.linearrings(c, indices=i))),
+        (ring, lambda c, i: shapely.linearrings(c, indices=i)),
+        (line, lambda c, i: shapely.linestrings(c, indices=i)),
+        (point, lambda c, i: shapely.points(c)),
+    ):
+        rows = np.flatnonzero(mask)
+        if rows.size == 0:
+            continue
+        flat, owner = _gather_index(offsets, rows)
+        coords = xyz[flat, :2] + cell[rows][owner]
+        geoms[rows] = build(coords, owner)
+    return geoms
+
+
+def ego_masked(
+    samples: pa.Table, instances: pa.Table, column: str, distance_m: float = 0.5,
+    geoms: np.ndarray | None = None, boundaries_by_lanelet: bool = False,
+) -> np.ndarray:
+    """Which instances an ego scenario masks (rule in the module docstring).
+
+    Args:
+        samples: ``samples`` table (``sample_id, ego_lanelet_id`` and ``column``).
+        instances: ``instances`` table, N rows.
+        column: ``ego_lane_lanelet_ids`` or ``ego_road_lanelet_ids``.
+        distance_m: distance for propagating the mask to boundaries and crossings.
+        geoms: (N,) geometries from :func:`instance_geometries` (built if omitted).
+        boundaries_by_lanelet: also mask boundaries listing a lanelet of the ego set.
+
+    Returns:
+        (N,) bool, True = masked. Instances of samples without an ego lanelet are False
+        (their scenario is undefined, see :func:`build_scenarios`).
+    """
+    inst = pl.from_arrow(instances.select(["sample_id", "cls", "lanelet_ids"])).with_row_index("_row")
+    ego = pl.from_arrow(samples.select(["sample_id", "ego_lanelet_id", column])).filter(
+        pl.col("ego_lanelet_id").is_not_null()
+    )
+    ego_sets = pl.concat([
+        ego.select("sample_id", pl.col("ego_lanelet_id").alias("lanelet_id")),
+        ego.select("sample_id", pl.col(column).alias("lanelet_id")).explode("lanelet_id").drop_nulls(),
+    ]).unique()
+    direct_classes = _LANE_CLASSES + ((MapClass.BOUNDARY.value,) if boundaries_by_lanelet else ())
+    direct = (
+        inst.filter(pl.col("cls").is_in(direct_classes))
+        .explode("lanelet_ids")
+        .join(ego_sets, left_on=["sample_id", "lanelet_ids"], right_on=["sample_id", "lanelet_id"], how="semi")
+        ["_row"].unique().to_numpy()
+    )
+    masked = np.zeros(instances.num_rows, dtype=bool)
+    masked[direct] = True
+    if direct.size == 0:
+        return masked
+    if geoms is None:
+        geoms = instance_geometries(instances, sample_codes(instances))
+    cls = inst["cls"].to_numpy()
+    valid = np.array([g is not None for g in geoms])
+    boundary = np.flatnonzero((cls == MapClass.BOUNDARY.value) & valid)
+    divider = np.flatnonzero(masked & np.isin(cls, DIVIDER_CLASSES) & valid)
+    if boundary.size and divider.size:
+        hits = shapely.STRtree(geoms[boundary]).query(geoms[divider], predicate="dwithin", distance=distance_m)
+        masked[boundary[np.unique(hits[1])]] = True
+    crossing = np.flatnonzero((cls == MapClass.PED_CROSSING.value) & valid)
+    sources = np.flatnonzero(masked & (cls != MapClass.PED_CROSSING.value) & valid)
+    if crossing.size and sources.size:
+        hits = shapely.STRtree(geoms[crossing]).query(geoms[sources], predicate="dwithin", distance=distance_m)
+        masked[crossing[np.unique(hits[1])]] = True
+    return masked
+
+
+def build_scenarios(
+    samples: pa.Table, instances: pa.Table, names, ego_scenarios: str = "auto", distance_m: float = 0.5,
+    boundaries_by_lanelet: bool = False,
+) -> ScenarioResult:
+    """Prior / masked flags of every instance for every sample and scenario.
+
+    Args:
+        samples: ``samples`` table.
+        instances: ``instances`` table.
+        names: requested scenarios (an unknown one raises ``ValueError`` listing the known).
+        ego_scenarios: ``auto`` / ``on`` / ``off`` (see :func:`dataset_scenarios`).
+        distance_m: mask propagation distance of the ego scenarios.
+        boundaries_by_lanelet: see :func:`ego_masked`.
+
+    Returns:
+        :class:`ScenarioResult` with the ``scenarios`` and ``scenario_samples`` tables.
+    """
+    names = dataset_scenarios(samples, names, ego_scenarios)
+    inst = pl.from_arrow(instances.select(["sample_id", "instance_id", "cls"]))
+    sample_ids = pl.from_arrow(samples.select(["sample_id", "ego_lanelet_id"]))
+    unknown = inst.join(sample_ids, on="sample_id", how="anti").height
+    if unknown:
+        raise ValueError(f"instances: {unknown} row(s) belong to sample ids absent from the samples table")
+    defined_ego = sample_ids.filter(pl.col("ego_lanelet_id").is_not_null()).select("sample_id")
+    geoms = None
+    if any(n in EGO_SCENARIOS for n in names):
+        geoms = instance_geometries(instances, sample_codes(instances))
+    parts = []
+    for name in names:
+        if name in EGO_SCENARIOS:
+            masked = ego_masked(samples, instances, EGO_LANELET_COLUMNS[name], distance_m, geoms,
+                                boundaries_by_lanelet)
+            part = inst.with_columns(in_prior=pl.Series(~masked)).filter(
+                pl.col("sample_id").is_in(defined_ego["sample_id"].implode())
+            )
+        else:
+            part = inst.with_columns(in_prior=pl.col("cls").is_in(sorted(PRIOR_CLASSES[name])))
+        parts.append(part.select("sample_id", pl.lit(name).alias("scenario"), "instance_id", "in_prior"))
+    rows = pl.concat(parts) if parts else pl.DataFrame(
+        schema={"sample_id": pl.Utf8, "scenario": pl.Utf8, "instance_id": pl.Int32, "in_prior": pl.Boolean}
+    )
+    counts = rows.group_by("sample_id", "scenario").agg(
+        pl.col("in_prior").sum().cast(pl.Int32).alias("n_prior"),
+        (~pl.col("in_prior")).sum().cast(pl.Int32).alias("n_masked"),
+    )
+    grid = sample_ids.with_row_index("_sample").join(
+        pl.DataFrame({"scenario": names}).with_row_index("_scenario"), how="cross"
+    )
+    is_ego = pl.col("scenario").is_in(list(EGO_SCENARIOS))
+    per_sample = (
+        grid.join(counts, on=["sample_id", "scenario"], how="left")
+        .sort(["_sample", "_scenario"])
+        .select(
+            "sample_id", "scenario",
+            (~is_ego | pl.col("ego_lanelet_id").is_not_null()).alias("defined"),
+            pl.col("n_prior").fill_null(0), pl.col("n_masked").fill_null(0),
+        )
+    )
+    return ScenarioResult(rows.to_arrow(), per_sample.to_arrow(), names)

@@ -1,0 +1,68 @@
+"""Stage ``scenarios``: the map-prior scenario cache of one dataset.
+
+Reads ``params.yaml:scenarios``, ``data/labels/{dataset}/{samples,instances}.parquet`` and
+``data/split/{dataset}/sample_splits.parquet`` (for per-split counts); writes
+``data/scenarios/{dataset}/{scenarios,scenario_samples}.parquet``, ``report.json`` (DVC
+metrics, with throughput) and ``report.md``.
+
+Usage: ``python stages/scenarios.py --dataset av2``
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+from m3tr.config import load_section
+from m3tr.io import write_json, write_text
+from m3tr.scenarios.config import ScenariosConfig
+from m3tr.scenarios.priors import build_scenarios
+from m3tr.scenarios.report import report_markdown, scenario_report
+from m3tr.schema import read_table, write_table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--labels", default=None, help="labels directory (default data/labels/{dataset})")
+    parser.add_argument("--split", default=None, help="split directory (default data/split/{dataset})")
+    parser.add_argument("--out", default=None, help="output directory (default data/scenarios/{dataset})")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+    cfg = load_section(ScenariosConfig, "scenarios", args.params)
+    labels = Path(args.labels or f"data/labels/{args.dataset}")
+    split = Path(args.split or f"data/split/{args.dataset}")
+    out = Path(args.out or f"data/scenarios/{args.dataset}")
+    samples = read_table(labels / "samples.parquet", "samples")
+    instances = read_table(labels / "instances.parquet", "instances")
+    sample_splits = read_table(split / "sample_splits.parquet", "sample_splits")
+
+    start = time.perf_counter()
+    result = build_scenarios(samples, instances, cfg.names, cfg.ego_scenarios, cfg.mask_distance_m,
+                             cfg.mask_boundaries_by_lanelet)
+    seconds = time.perf_counter() - start
+    throughput = samples.num_rows * len(result.names) / max(seconds, 1e-9)
+    logging.info("%d samples x %d scenarios in %.2f s: %.0f samples x scenarios / s",
+                 samples.num_rows, len(result.names), seconds, throughput)
+
+    write_table(result.scenarios, out / "scenarios.parquet", "scenarios")
+    write_table(result.scenario_samples, out / "scenario_samples.parquet", "scenario_samples")
+    report = scenario_report(result.scenarios, result.scenario_samples, instances, sample_splits)
+    write_json(out / "report.json", {
+        "dataset": args.dataset,
+        "scenarios": report,
+        "throughput/samples_x_scenarios_per_s": throughput,
+        "seconds": seconds,
+        "n_samples": samples.num_rows,
+        "n_instances": instances.num_rows,
+    })
+    write_text(out / "report.md", report_markdown(report, args.dataset, throughput))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""Stage ``split``: assign the logs (samples) of one dataset to train/val/test and measure leakage.
+
+Reads ``params.yaml:split`` and ``data/labels/{dataset}/samples.parquet``; writes
+``data/split/{dataset}/{log_splits,sample_splits}.parquet``, ``leakage.json`` (DVC metrics),
+``leakage.md``, ``zones.yaml`` (the zones used, empty without zones) and one PNG per city
+into ``reports/figures/split_{dataset}/``.
+
+Usage: ``python stages/split.py --dataset av2``
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from m3tr.config import load_section
+from m3tr.io import atomic_dir, write_json, write_text
+from m3tr.schema import read_table, write_table
+from m3tr.splits.config import SplitConfig
+from m3tr.splits.pipeline import leakage_markdown, split_dataset, write_figures
+from m3tr.splits.zones import write_zones
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", required=True, help="dataset name (a key of split.datasets)")
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--labels", default=None, help="labels directory (default data/labels/{dataset})")
+    parser.add_argument("--out", default=None, help="output directory (default data/split/{dataset})")
+    parser.add_argument("--figures", default=None, help="figure directory (default reports/figures/split_{dataset})")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+    cfg = load_section(SplitConfig, "split", args.params)
+    ds_cfg = cfg.for_dataset(args.dataset)
+    labels = Path(args.labels or f"data/labels/{args.dataset}")
+    out = Path(args.out or f"data/split/{args.dataset}")
+    figures = Path(args.figures or f"reports/figures/split_{args.dataset}")
+
+    samples = read_table(labels / "samples.parquet", "samples")
+    result = split_dataset(samples, ds_cfg, cfg.leak_radius_m, where=f"{args.params}:split.datasets.{args.dataset}")
+    write_table(result.log_splits, out / "log_splits.parquet", "log_splits")
+    write_table(result.sample_splits, out / "sample_splits.parquet", "sample_splits")
+    write_zones(out / "zones.yaml", result.zones)
+    write_json(out / "leakage.json", result.metrics)
+    write_text(out / "leakage.md", leakage_markdown(result.metrics, args.dataset))
+    with atomic_dir(figures) as tmp:
+        write_figures(result, tmp, args.dataset)
+    r = f"{cfg.leak_radius_m:g}"
+    for name in ("original", "split"):
+        m = result.metrics[name]
+        logging.info("%s split: val leak %s, test leak %s", name, m[f"val/leak_share@{r}m"], m[f"test/leak_share@{r}m"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
