@@ -229,61 +229,6 @@ def log_metrics_to_run(run_id: str, metrics: Mapping[str, float], step: int | No
     Run(_client(uri), run_id).log_metrics(metrics, step)
 
 
-# --------------------------------------------------------------------------- study (report stage)
-# Functions used by the report stage (m3tr.reports.report) to read the training runs back,
-# group them under the study's parent run and attach the tables.
-
-
-def run_info(run_id: str, uri: str | None = None) -> dict[str, Any] | None:
-    """``{"run_id", "experiment_id", "name", "status", "tags", "metrics", "params"}`` of a run, or None if unknown."""
-    from mlflow.exceptions import MlflowException
-
-    try:
-        run = _client(uri).get_run(run_id)
-    except MlflowException:
-        return None
-    return {
-        "run_id": run.info.run_id,
-        "experiment_id": run.info.experiment_id,
-        "name": run.info.run_name,
-        "status": run.info.status,
-        "tags": dict(run.data.tags),
-        "metrics": dict(run.data.metrics),
-        "params": dict(run.data.params),
-    }
-
-
-def set_run_tags(run_id: str, tags: Mapping[str, Any], uri: str | None = None) -> None:
-    """Set tags on an existing run (e.g. ``mlflow.parentRunId`` to nest it under a study run)."""
-    Run(_client(uri), run_id).set_tags(tags)
-
-
-def start_run_in_experiment(experiment_id: str, run_name: str, tags: Mapping[str, Any] | None = None,
-                            uri: str | None = None) -> Run:
-    """Start a run in an existing experiment, tagged with ``git_commit`` and ``dvc_exp``."""
-    from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
-
-    client = _client(uri)
-    all_tags = {MLFLOW_RUN_NAME: run_name, "git_commit": git_commit(), "dvc_exp": os.environ.get("DVC_EXP_NAME"), **(tags or {})}
-    created = client.create_run(experiment_id, tags={k: str(v) for k, v in all_tags.items() if v is not None}, run_name=run_name)
-    return Run(client, created.info.run_id, experiment_id)
-
-
-def log_table(run_id: str, data: Mapping[str, list], artifact_file: str, uri: str | None = None) -> None:
-    """``mlflow.log_table`` of a column mapping into run ``run_id`` (shown in the UI's evaluation view)."""
-    _client(uri).log_table(run_id, data=dict(data), artifact_file=artifact_file)
-
-
-def log_artifacts(run_id: str, directory: str | Path, artifact_path: str | None = None, uri: str | None = None) -> None:
-    """Upload every file under ``directory`` to run ``run_id``."""
-    _client(uri).log_artifacts(run_id, str(directory), artifact_path)
-
-
-def metric_history(run_id: str, key: str, uri: str | None = None) -> list[tuple[int, float]]:
-    """``[(step, value), ...]`` of one metric of a run (``MlflowClient.get_metric_history``)."""
-    return [(int(m.step), float(m.value)) for m in _client(uri).get_metric_history(run_id, mlflow_key(key))]
-
-
 def start_run_in_experiment(experiment_id: str, run_name: str, tags: Mapping[str, Any] | None = None,
                             uri: str | None = None) -> Run:
     """Start a run in an existing experiment (e.g. a study's parent run beside its training runs)."""

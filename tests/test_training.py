@@ -293,3 +293,21 @@ def test_read_lidar_turns_nuscenes_sweeps_into_the_label_frame(tmp_path):
     (tmp_path / "bad.bin").write_bytes(b"\x00" * 8)
     with pytest.raises(ValueError, match="bad.bin"):
         read_lidar(tmp_path / "bad.bin")
+
+
+def test_backbone_parameters_get_the_backbone_learning_rate():
+    """The camera ResNet's parameters land in the backbone group (lr x backbone_lr_mult)."""
+    import dataclasses
+
+    from m3tr.model import build_model
+    from m3tr.model.config import CameraLSSConfig, ModelConfig
+    from m3tr.training.config import TrainConfig
+    from m3tr.training.trainer import param_groups
+
+    model_cfg = ModelConfig(bev_encoder="camera_lss", camera=CameraLSSConfig(backbone="resnet18"))
+    model, _ = build_model(model_cfg)
+    groups = {g["name"]: g for g in param_groups(model, TrainConfig())}
+    resnet = {id(p) for p in model.bev_encoder.backbone.parameters()}
+    assert {id(p) for p in groups["backbone"]["params"]} == resnet
+    assert groups["backbone"]["lr"] == pytest.approx(TrainConfig().lr * TrainConfig().backbone_lr_mult)
+    assert dataclasses.replace(TrainConfig()).backbone_prefixes == ("bev_encoder.backbone",)

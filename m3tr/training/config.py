@@ -84,7 +84,7 @@ class TrainConfig:
     lr: float = 6e-4
     weight_decay: float = 0.01
     backbone_lr_mult: float = 0.1
-    backbone_prefixes: tuple[str, ...] = ("bev_encoder.trunk",)
+    backbone_prefixes: tuple[str, ...] = ("bev_encoder.backbone",)
     warmup_steps: int = 50
     warmup_start_factor: float = 1.0 / 3.0
     min_lr_ratio: float = 1e-3

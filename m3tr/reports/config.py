@@ -1,0 +1,73 @@
+"""Typed configuration of the report stage: the ``tables:`` section of ``params.yaml``.
+
+Example::
+
+    tables:
+      profile: default
+      datasets: [av2, nuscenes]
+      paper_results: ../shared/paper/m3tr_results.yaml
+      qualitative: {dataset: av2, sample_id: null, scenarios: [...]}
+      mlflow: true
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from m3tr.constants import check_scenarios
+
+DEFAULT_QUALITATIVE_SCENARIOS = ("ego_lane_masked", "ego_road_masked", "boundaries_only", "centerlines_only")
+
+
+@dataclass(frozen=True)
+class QualitativeConfig:
+    """The paper-style qualitative figure (prior, expert, generalist, ground truth per scenario).
+
+    Attributes:
+        dataset: dataset of the sample shown.
+        sample_id: the sample; ``null`` picks the evaluated sample with the most
+            ground-truth elements (ties: the first in sample-id order).
+        scenarios: the scenarios shown, one row each.
+        score_threshold: predictions scoring below this are not drawn.
+    """
+
+    dataset: str = "av2"
+    sample_id: str | None = None
+    scenarios: tuple[str, ...] = DEFAULT_QUALITATIVE_SCENARIOS
+    score_threshold: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_threshold < 1.0:
+            raise ValueError(f"tables.qualitative.score_threshold: must be in [0, 1), got {self.score_threshold}")
+        check_scenarios(self.scenarios, "tables.qualitative.scenarios")
+        if not self.scenarios:
+            raise ValueError("tables.qualitative.scenarios: name at least one scenario")
+
+
+@dataclass(frozen=True)
+class TablesConfig:
+    """The ``tables:`` section.
+
+    Attributes:
+        profile: name of the parameter profile the study ran with, printed on every table
+            (``m3tr profile NAME --apply`` and ``dvc exp run $(m3tr profile NAME)`` set it).
+        datasets: datasets whose tables are written; a paper table of a dataset not listed
+            says so instead of showing numbers.
+        paper_results: the paper's published numbers (YAML); a missing file omits the
+            paper blocks. Relative paths are relative to the repository root.
+        qualitative: the qualitative figure.
+        mlflow: log the evaluation metrics into the training runs, group them under a
+            parent run per experiment and attach the tables (``false``: files only).
+    """
+
+    profile: str = "default"
+    datasets: tuple[str, ...] = ("av2", "nuscenes")
+    paper_results: str = "../shared/paper/m3tr_results.yaml"
+    qualitative: QualitativeConfig = field(default_factory=QualitativeConfig)
+    mlflow: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            raise ValueError("tables.datasets: name at least one dataset")
+        if len(set(self.datasets)) != len(self.datasets):
+            raise ValueError(f"tables.datasets has duplicates: {list(self.datasets)}")

@@ -1,0 +1,324 @@
+"""Figures of the report, rendered offline with matplotlib (Agg) as PNG.
+
+* :func:`plot_pr_curves`: precision-recall curves per class from the curves the
+  evaluation stores in the metrics files (:func:`find_pr_curves` reads them).
+* :func:`plot_training_curves`: losses per step and validation metrics per epoch, from the
+  MLflow metric histories of the training runs.
+* :func:`plot_qualitative`: the paper's qualitative figure — for one sample and each
+  scenario: the map prior, the expert's prediction, the generalist's prediction and the
+  ground truth, drawn over a bird's-eye view of the sample's map.
+
+Every function takes plain data (arrays, dicts, tables) and a path; reading the stage
+outputs is the job of :mod:`m3tr.reports.report`.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from m3tr.constants import CLASSES
+from m3tr.io import atomic_path
+
+log = logging.getLogger(__name__)
+
+#: One colour per class, in ``CLASSES`` order.
+CLASS_COLORS: dict[str, str] = {
+    "divider_dashed": "#ff7f0e",
+    "divider_solid": "#d62728",
+    "boundary": "#1f77b4",
+    "centerline": "#2ca02c",
+    "ped_crossing": "#9467bd",
+}
+CLASS_STYLES: dict[str, str] = {"divider_dashed": "--"}
+DPI = 110
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=DPI, bbox_inches="tight")
+    _pyplot().close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------- PR curves
+
+_CURVE_KEYS = ("pr_curves", "pr_curve", "curves", "PR", "pr")
+#: Names of the curve groups in the evaluation's output (``completion`` = AP^C, ``all`` = AP).
+_METRIC_ALIASES = {"AP_C": "completion", "AP": "all"}
+
+
+def _as_curve(obj: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(recall, precision)`` from the shapes a stored curve may take."""
+    if isinstance(obj, Mapping):
+        prec = obj.get("precision")
+        rec = obj.get("recall")
+        if prec is None:
+            return None
+        prec = np.asarray(prec, dtype=float)
+        rec = np.linspace(0.0, 1.0, len(prec)) if rec is None else np.asarray(rec, dtype=float)
+        return (rec, prec) if len(rec) == len(prec) and len(prec) else None
+    if isinstance(obj, (list, tuple)) and obj and all(isinstance(v, (int, float)) for v in obj):
+        prec = np.asarray(obj, dtype=float)
+        return np.linspace(0.0, 1.0, len(prec)), prec
+    return None
+
+
+def find_pr_curves(metrics: Mapping[str, Any], scenario: str, metric: str = "AP_C") -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The stored precision-recall curves of one scenario: ``{cls: {threshold: (recall, precision)}}``.
+
+    Accepts curves under ``scenarios.<s>.<key>`` with ``key`` one of ``pr_curves``,
+    ``pr_curve``, ``curves``, optionally nested by metric (``AP_C`` / ``AP``), then by
+    class, then by threshold; a curve is ``{"recall": [...], "precision": [...]}`` or a
+    list of precisions at evenly spaced recall levels. Missing curves give ``{}``.
+    """
+    entry = (metrics.get("scenarios") or {}).get(scenario) or {}
+    store = next((entry[k] for k in _CURVE_KEYS if isinstance(entry.get(k), Mapping)), None)
+    if store is None:
+        return {}
+    recall = store.get("recall")
+    for key in (metric, _METRIC_ALIASES.get(metric, "")):
+        if key in store and isinstance(store[key], Mapping):
+            store = store[key]
+            break
+    if recall is not None:
+        # the evaluation's layout: one recall axis, precisions per class and threshold
+        store = {c: {t: {"recall": recall, "precision": p} for t, p in per.items()} if isinstance(per, Mapping) else per
+                 for c, per in store.items()}
+    out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    for cls in CLASSES:
+        per = store.get(cls)
+        if per is None:
+            continue
+        curve = _as_curve(per)
+        if curve is not None:
+            out[cls] = {"": curve}
+            continue
+        if isinstance(per, Mapping):
+            curves = {str(t): c for t, v in per.items() if (c := _as_curve(v)) is not None}
+            if curves:
+                out[cls] = curves
+    return out
+
+
+def _pick_threshold(curves: Mapping[str, tuple], preferred: str = "1.0") -> str:
+    keys = list(curves)
+    if preferred in keys:
+        return preferred
+    for key in keys:
+        try:
+            if abs(float(key) - float(preferred)) < 1e-6:
+                return key
+        except ValueError:
+            continue
+    return keys[len(keys) // 2]
+
+
+def plot_pr_curves(series: Mapping[str, Mapping[str, Mapping[str, tuple]]], title: str, path: str | Path) -> Path | None:
+    """One panel per class, one line per model.
+
+    Args:
+        series: ``{model label: {cls: {threshold: (recall, precision)}}}`` (from :func:`find_pr_curves`).
+        title: figure title.
+        path: PNG to write.
+
+    Returns:
+        ``path``, or ``None`` when no curve was given.
+    """
+    if not any(series.values()):
+        return None
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(CLASSES), figsize=(3.2 * len(CLASSES), 3.2), sharey=True)
+    for ax, cls in zip(axes, CLASSES):
+        for label, per_class in series.items():
+            curves = per_class.get(cls)
+            if not curves:
+                continue
+            t = _pick_threshold(curves)
+            rec, prec = curves[t]
+            ax.plot(rec, prec, label=label, lw=1.4)
+            ax.set_title(f"{cls}" + (f" @ {t} m" if t else ""), fontsize=9)
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("recall")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("precision")
+    handles, labels = [], []
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8, bbox_to_anchor=(0.5, -0.08))
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------- training curves
+
+
+def plot_training_curves(histories: Mapping[str, Mapping[str, Sequence[tuple[int, float]]]], title: str, path: str | Path) -> Path | None:
+    """Losses per step (left) and validation metrics per epoch (right), one line per model.
+
+    Args:
+        histories: ``{model label: {metric key: [(step, value), ...]}}``; keys containing
+            ``loss`` go left, keys starting with ``val/`` and containing ``mAP`` go right.
+        title: figure title.
+        path: PNG to write.
+
+    Returns:
+        ``path``, or ``None`` without any history.
+    """
+    if not any(histories.values()):
+        return None
+    plt = _pyplot()
+    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 3.6))
+    for label, keys in histories.items():
+        loss_key = _choose(keys, ("train/loss", "train/loss_total", "loss"), "loss")
+        if loss_key:
+            steps, values = zip(*sorted(keys[loss_key]))
+            ax_loss.plot(steps, values, lw=1.0, label=f"{label}")
+        val_key = _choose(keys, ("val/mAP_C", "val/mAP"), "val/")
+        if val_key:
+            steps, values = zip(*sorted(keys[val_key]))
+            ax_val.plot(steps, [100 * v if v <= 1.0 else v for v in values], marker="o", ms=3, lw=1.0, label=f"{label} ({val_key})")
+    ax_loss.set_xlabel("optimizer step")
+    ax_loss.set_ylabel("training loss")
+    ax_loss.set_yscale("log")
+    ax_val.set_xlabel("epoch")
+    ax_val.set_ylabel("validation mAP (%)")
+    for ax in (ax_loss, ax_val):
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+def _choose(keys: Mapping[str, Any], preferred: Sequence[str], contains: str) -> str | None:
+    for key in preferred:
+        if keys.get(key):
+            return key
+    candidates = sorted(k for k in keys if contains in k and keys[k] and ("mAP" in k or contains == "loss"))
+    if contains == "loss":
+        total = [k for k in candidates if k.count("/") <= 1 and "_d" not in k]
+        candidates = total or candidates
+    return candidates[0] if candidates else None
+
+
+# ---------------------------------------------------------------------------- qualitative
+
+
+def _viz():
+    """:mod:`m3tr.viz` (the project's BEV drawing functions), or ``None`` where it is missing."""
+    try:
+        from m3tr import viz
+    except ImportError:
+        return None
+    return viz
+
+
+def _class_style(cls: str) -> tuple[str, str]:
+    viz = _viz()
+    if viz is not None and cls in getattr(viz, "CLASS_STYLE", {}):
+        return viz.CLASS_STYLE[cls]
+    return CLASS_COLORS.get(cls, "k"), CLASS_STYLES.get(cls, "-")
+
+
+def _draw_elements(ax, elements: Sequence[Mapping[str, Any]], alpha: float = 1.0, lw: float = 1.6) -> None:
+    """Polylines / polygons in the ego frame: x forward drawn up, y left drawn left."""
+    elements = [el for el in elements if np.asarray(el["points"]).ndim == 2 and len(el["points"]) >= 2]
+    viz = _viz()
+    if viz is not None and hasattr(viz, "plot_vector_elements"):
+        viz.plot_vector_elements(ax, [el["cls"] for el in elements], [np.asarray(el["points"], dtype=float) for el in elements],
+                                 linewidth=lw, alpha=alpha, closed=[bool(el.get("closed")) for el in elements],
+                                 label_classes=False)
+        return
+    for el in elements:
+        pts = np.asarray(el["points"], dtype=float)
+        if el.get("closed"):
+            pts = np.vstack([pts, pts[:1]])
+        colour, style = _class_style(el["cls"])
+        ax.plot(-pts[:, 1], pts[:, 0], color=colour, ls=style, lw=lw, alpha=alpha)
+
+
+def _background(ax, background: Any, extent: tuple[float, float, float, float]) -> None:
+    """The map under a panel: a callable drawing it (e.g. the sample's HD map), or grey elements."""
+    x0, x1, y0, y1 = extent
+    ax.set_facecolor("#f4f4f4")
+    if callable(background):
+        before = set(ax.get_children())
+        background(ax)
+        for artist in set(ax.get_children()) - before:
+            if hasattr(artist, "set_alpha"):
+                artist.set_alpha(0.3)
+    elif background:
+        for el in background:
+            pts = np.asarray(el["points"], dtype=float)
+            if len(pts) >= 2:
+                ax.plot(-pts[:, 1], pts[:, 0], color="#c8c8c8", lw=3.0, solid_capstyle="round", zorder=0)
+    ax.set_xlim(-y1, -y0)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_xlabel("")
+    ax.set_ylabel("")
+
+
+def plot_qualitative(
+    panels: Sequence[Mapping[str, Any]],
+    extent_m: tuple[float, float, float, float],
+    title: str,
+    path: str | Path,
+    column_titles: Sequence[str] = ("prior", "expert", "generalist", "ground truth"),
+) -> Path:
+    """The qualitative grid: one row per scenario, one column per view.
+
+    Args:
+        panels: per row ``{"scenario": str, "views": [elements, ...] (one per column),
+            "background": elements | callable(ax) | None}`` (a callable draws the map
+            under the panel, faded); an element is ``{"cls", "points" (N, 2|3)
+            ego frame metres, "closed"}``; a view of ``None`` is drawn as "not available".
+        extent_m: ``(x_min, x_max, y_min, y_max)`` of the ego-frame patch, metres.
+        title: figure title.
+        path: PNG to write.
+        column_titles: one per view.
+    """
+    plt = _pyplot()
+    rows, cols = len(panels), len(column_titles)
+    width = 2.2 * cols
+    x0, x1, y0, y1 = extent_m
+    height = max(1.0, 2.2 * (x1 - x0) / max(y1 - y0, 1e-6) / 2.0) * rows
+    fig, axes = plt.subplots(rows, cols, figsize=(width, min(height, 4.5 * rows)), squeeze=False)
+    for r, panel in enumerate(panels):
+        for c, view in enumerate(panel["views"]):
+            ax = axes[r][c]
+            _background(ax, panel.get("background"), extent_m)
+            if view is None:
+                ax.text(0.5, 0.5, "not available", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+            else:
+                _draw_elements(ax, view)
+            ax.plot([0], [0], marker="^", color="k", ms=5)
+            if r == 0:
+                ax.set_title(column_titles[c], fontsize=9)
+            if c == 0:
+                ax.set_ylabel(panel["scenario"], fontsize=8)
+    handles = [plt.Line2D([0], [0], color=_class_style(c)[0], ls=_class_style(c)[1], lw=2) for c in CLASSES]
+    fig.legend(handles, list(CLASSES), loc="lower center", ncol=len(CLASSES), fontsize=7, bbox_to_anchor=(0.5, -0.02))
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path)

@@ -1,0 +1,456 @@
+"""The report stage, end to end: stage outputs in, tables / figures / HTML / MLflow out.
+
+:func:`collect_results` reads the metrics files of the study's models, the paper's numbers
+(if the file exists) and the label features; :func:`write_report` writes
+``reports/tables/*.md|.tex``, ``reports/figures/study/*.png`` and the self-contained
+``reports/index.html``; :func:`publish_to_mlflow` logs the evaluation metrics into the
+training runs they evaluate and groups the runs under a parent run.
+
+**The parent run.** A parent created before training (and handed to the train stages)
+would be a dependency of every train stage: a new parent id would re-run the whole study
+on every ``dvc repro``. Instead the parent is created *lazily, at the end*, by the report
+stage, which runs exactly when something changed. It gets one run per MLflow experiment the
+study's training runs live in (MLflow nests runs only within one experiment), tagged
+``m3tr.role=study``, ``m3tr.study_id`` (shared by the parents of one report), the git
+commit, the DVC experiment name and the profile; the tables are its artifacts. Every
+training run of the study that has no parent yet — the runs trained by this
+``dvc repro`` / ``dvc exp run`` — is nested under it (``mlflow.parentRunId``); runs reused
+from the DVC cache stay under the study that trained them, and the parent records every
+run id it reports in its tables and in the ``m3tr.runs`` tag.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from m3tr.config import ConfigError, from_dict, load_yaml
+from m3tr.constants import CLASSES
+from m3tr.io import atomic_dir, write_text
+from m3tr.reports import figures as F
+from m3tr.reports.config import TablesConfig
+from m3tr.reports.html import Figure, render_report
+from m3tr.reports.labels import label_features
+from m3tr.reports.study import EVAL_SCENARIOS, Plan, Role, check_study, load_plan, resolve_roles, table_roles
+from m3tr.reports.tables import StudyResults, Table, build_tables, to_latex, to_markdown
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ReportPaths:
+    """Where the report stage reads and writes (relative to the repository root).
+
+    Attributes:
+        metrics: ``metrics/<model>.json`` directory.
+        labels: ``data/labels`` (one directory per dataset).
+        split: ``data/split`` (one directory per dataset).
+        scenarios: ``data/scenarios`` (one directory per dataset).
+        predictions: ``predictions`` (one entry per model).
+        split_figures: ``reports/figures`` (the split stage's ``split_<dataset>/`` folders).
+        tables: output folder of the tables.
+        figures: output folder of the report's figures.
+        html: output HTML file.
+    """
+
+    metrics: Path = Path("metrics")
+    labels: Path = Path("data/labels")
+    split: Path = Path("data/split")
+    scenarios: Path = Path("data/scenarios")
+    predictions: Path = Path("predictions")
+    split_figures: Path = Path("reports/figures")
+    tables: Path = Path("reports/tables")
+    figures: Path = Path("reports/figures/study")
+    html: Path = Path("reports/index.html")
+
+
+@dataclass
+class Report:
+    """What :func:`write_report` produced."""
+
+    tables: list[Table]
+    figures: list[Figure] = field(default_factory=list)
+    html: Path | None = None
+    parent_runs: dict[str, str] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------- inputs
+
+
+def load_config(params: str | Path | dict) -> TablesConfig:
+    data = params if isinstance(params, dict) else load_yaml(params)
+    return from_dict(TablesConfig, data.get("tables") or {}, "params.yaml:tables")
+
+
+def load_paper(path: str | Path) -> dict[str, Any] | None:
+    """The paper's numbers, or ``None`` (logged) when the file does not exist."""
+    path = Path(path)
+    if not path.is_file():
+        log.info("paper results %s not found: the tables show our numbers only", path)
+        return None
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of paper tables, got {type(data).__name__}")
+    return data
+
+
+def reported_models(plan: Plan, datasets: list[str] | tuple[str, ...]) -> list[str]:
+    """Names of the models the tables of ``datasets`` read, in plan order."""
+    needed: set[str] = set()
+    for ds in datasets:
+        for roles in table_roles(ds, plan.kind(ds)).values():
+            needed.update(m.name for m in resolve_roles(plan, roles).values())
+    # the generalists' other scenarios and the figures read nothing beyond these
+    return [name for name in plan.models if name in needed]
+
+
+def load_metrics(paths: ReportPaths, names: list[str]) -> dict[str, dict[str, Any]]:
+    """``{name: metrics mapping}``; a missing or malformed file raises naming it."""
+    out = {}
+    for name in names:
+        path = paths.metrics / f"{name}.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: metrics of model {name!r} not found (run evaluate@{name})")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not valid JSON: {err}") from err
+        if not isinstance(data.get("scenarios"), dict):
+            raise ValueError(f"{path}: key 'scenarios' missing or not a mapping (metrics file contract)")
+        out[name] = data
+    return out
+
+
+def collect_results(params: str | Path | dict, paths: ReportPaths = ReportPaths()) -> tuple[StudyResults, TablesConfig]:
+    """Everything the tables need, read from the stage outputs.
+
+    Raises:
+        ConfigError: the study plan is invalid (see :func:`m3tr.reports.study.check_study`).
+        FileNotFoundError: the metrics file of a reported model is missing.
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    cfg = load_config(data)
+    check_study(data, list(cfg.datasets))
+    plan = load_plan(data)
+    names = reported_models(plan, cfg.datasets)
+    metrics = load_metrics(paths, names)
+    labels = {}
+    for ds in cfg.datasets:
+        feats = label_features(paths.labels / ds, paths.split / ds)
+        if feats is not None:
+            labels[ds] = feats
+    results = StudyResults(plan, metrics, tuple(cfg.datasets), cfg.profile, load_paper(cfg.paper_results), labels)
+    return results, cfg
+
+
+# ---------------------------------------------------------------------------- figures
+
+
+def _read_predictions(root: Path, model: str):
+    import pyarrow as pa
+
+    from m3tr.schema import read_table
+
+    path = root / model
+    files = sorted(path.glob("*.parquet")) if path.is_dir() else [p for p in (root / f"{model}.parquet",) if p.is_file()]
+    if not files:
+        return None
+    return pa.concat_tables([read_table(f, "predictions") for f in files])
+
+
+def _elements(table, score_threshold: float | None = None) -> list[dict[str, Any]]:
+    rows = table.to_pylist()
+    if score_threshold is not None:
+        rows = [r for r in rows if r["score"] >= score_threshold]
+    return [{"cls": r["cls"], "points": r["points"], "closed": bool(r.get("closed", False))} for r in rows]
+
+
+def qualitative_figure(results: StudyResults, cfg: TablesConfig, paths: ReportPaths, out: Path) -> Figure | None:
+    """The paper-style qualitative grid for one sample (prior, expert, generalist, GT per scenario)."""
+    import polars as pl
+    import pyarrow.compute as pc
+
+    from m3tr.schema import read_table
+
+    q = cfg.qualitative
+    ds = q.dataset
+    if ds not in results.datasets:
+        log.info("qualitative figure: dataset %s not reported; skipped", ds)
+        return None
+    plan = results.plan
+    inst_path = paths.labels / ds / "instances.parquet"
+    scen_path = paths.scenarios / ds / "scenarios.parquet"
+    if not inst_path.is_file() or not scen_path.is_file():
+        log.info("qualitative figure: %s or %s missing; skipped", inst_path, scen_path)
+        return None
+    generalist = resolve_roles(plan, [Role(ds, "m3tr", "generalist")])[Role(ds, "m3tr", "generalist")]
+    gen_pred = _read_predictions(paths.predictions, generalist.name)
+    if gen_pred is None or gen_pred.num_rows == 0:
+        log.info("qualitative figure: no predictions of %s; skipped", generalist.name)
+        return None
+    instances = read_table(inst_path, "instances")
+    scenarios = read_table(scen_path, "scenarios")
+    sample_id = q.sample_id
+    if sample_id is None:
+        predicted = set(gen_pred.column("sample_id").to_pylist())
+        counts = (
+            pl.from_arrow(instances.select(["sample_id"])).filter(pl.col("sample_id").is_in(list(predicted)))
+            .group_by("sample_id").len().sort(["len", "sample_id"], descending=[True, False])
+        )
+        if counts.height == 0:
+            return None
+        sample_id = counts["sample_id"][0]
+    gt = instances.filter(pc.equal(instances["sample_id"], sample_id))
+    if gt.num_rows == 0:
+        raise ValueError(f"params.yaml:tables.qualitative.sample_id: sample {sample_id!r} has no instances in {inst_path}")
+    gt_rows = gt.to_pylist()
+    gt_elems = [{"cls": r["cls"], "points": r["points"], "closed": r["closed"]} for r in gt_rows]
+    kind_scenarios = EVAL_SCENARIOS.get(plan.kind(ds), ())
+    panels = []
+    for s in q.scenarios:
+        sc = scenarios.filter(pc.and_(pc.equal(scenarios["sample_id"], sample_id), pc.equal(scenarios["scenario"], s)))
+        in_prior = {r["instance_id"]: r["in_prior"] for r in sc.to_pylist()}
+        if not in_prior:
+            continue
+        prior = [e for e, r in zip(gt_elems, gt_rows) if in_prior.get(r["instance_id"], False)]
+        expert_view = None
+        if s in kind_scenarios:
+            role = Role(ds, "m3tr", "expert", s)
+            expert = resolve_roles(plan, [role])[role]
+            pred = _read_predictions(paths.predictions, expert.name)
+            if pred is not None:
+                sel = pred.filter(pc.and_(pc.equal(pred["sample_id"], sample_id), pc.equal(pred["scenario"], s)))
+                expert_view = _elements(sel, q.score_threshold)
+        sel = gen_pred.filter(pc.and_(pc.equal(gen_pred["sample_id"], sample_id), pc.equal(gen_pred["scenario"], s)))
+        gen_view = _elements(sel, q.score_threshold) if sel.num_rows else None
+        panels.append({"scenario": s, "views": [prior, expert_view, gen_view, gt_elems], "background": gt_elems})
+    if not panels:
+        return None
+    extent = _extent(gt_elems)
+    background = _hd_map_background(paths, ds, sample_id, extent) if plan.kind(ds) == "av2" else None
+    if background is not None:
+        for panel in panels:
+            panel["background"] = background
+    path = F.plot_qualitative(panels, extent, f"{ds}: sample {sample_id} (predictions with score >= {q.score_threshold})", out / f"qualitative_{ds}.png",
+                              ("prior", "M3TR expert", "M3TR generalist", "ground truth"))
+    return Figure(f"Qualitative results on {plan.dataset_label(ds)}, sample {sample_id}: map prior, the M3TR expert of the "
+                  f"scenario, the M3TR generalist and the ground truth, per scenario (BEV, x forward = up).", path, "Qualitative results")
+
+
+def _hd_map_background(paths: ReportPaths, dataset: str, sample_id: str, extent: tuple[float, float, float, float]):
+    """A function drawing the sample's HD map (AV2 layout, :func:`m3tr.viz.plot_static_map`), or ``None``."""
+    import pyarrow.compute as pc
+
+    from m3tr.schema import read_table
+
+    try:
+        from m3tr.viz import load_sample, plot_static_map
+    except ImportError:
+        return None
+    samples = read_table(paths.labels / dataset / "samples.parquet", "samples")
+    rows = samples.filter(pc.equal(samples["sample_id"], sample_id)).to_pylist()
+    if not rows:
+        return None
+    row = rows[0]
+    log_dir = Path(row["dataset_root"]) / Path(row["lidar_path"]).parents[2]
+    try:
+        view = load_sample(log_dir, timestamp_ns=int(row["timestamp_ns"]))
+    except Exception as err:  # a log the map reader cannot open: fall back to the grey elements
+        log.info("qualitative figure: no HD map background for %s (%s)", sample_id, err)
+        return None
+    x0, x1, y0, y1 = extent
+    range_m = (max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
+    return lambda ax: plot_static_map(ax, view.static_map, view.city_SE3_ego, range_m=range_m, centerlines=False)
+
+
+def _extent(elements: list[dict[str, Any]]) -> tuple[float, float, float, float]:
+    import numpy as np
+
+    pts = np.concatenate([np.asarray(e["points"], dtype=float)[:, :2] for e in elements]) if elements else np.zeros((1, 2))
+    x0, y0 = np.floor(pts.min(axis=0)) - 1.0
+    x1, y1 = np.ceil(pts.max(axis=0)) + 1.0
+    return float(x0), float(x1), float(y0), float(y1)
+
+
+def pr_figures(results: StudyResults, out: Path) -> list[Figure]:
+    """Precision-recall curves (AP^C) of MapTRv2, the experts and the generalist, per dataset."""
+    figs = []
+    for ds in results.datasets:
+        scenarios = EVAL_SCENARIOS.get(results.plan.kind(ds), ())
+        if not scenarios:
+            continue
+        s = scenarios[0]
+        roles = {
+            "MapTRv2": Role(ds, "maptrv2", "no_prior"),
+            "MapEX expert": Role(ds, "mapex", "expert", s),
+            "M3TR expert": Role(ds, "m3tr", "expert", s),
+            "M3TR generalist": Role(ds, "m3tr", "generalist"),
+        }
+        assigned = resolve_roles(results.plan, list(roles.values()))
+        series = {label: F.find_pr_curves(results.metrics.get(assigned[r].name, {}), s, "AP_C") for label, r in roles.items()}
+        path = F.plot_pr_curves(series, f"{ds}: precision-recall (AP$^C$), scenario {s}", out / f"pr_{ds}_{s}.png")
+        if path is not None:
+            figs.append(Figure(f"Precision-recall curves of the completion AP (elements missing from the prior), {ds}, scenario {s}.", path, "Precision-recall curves"))
+        else:
+            log.info("no stored precision-recall curves for %s; figure skipped", ds)
+    return figs
+
+
+def training_figures(results: StudyResults, out: Path) -> list[Figure]:
+    """Training losses and validation mAP per model, from the MLflow metric histories."""
+    from m3tr import tracking
+
+    figs = []
+    for ds in results.datasets:
+        histories: dict[str, dict[str, list[tuple[int, float]]]] = {}
+        for name, model in results.plan.models.items():
+            if model.dataset != ds or name not in results.metrics:
+                continue
+            run_id = results.metrics[name].get("run_id")
+            info = tracking.run_info(run_id) if run_id else None
+            if info is None:
+                continue
+            keys = [k for k in info["metrics"] if k in ("train/loss", "val/mAP_C", "val/mAP")]
+            histories[name] = {k: tracking.metric_history(run_id, k) for k in keys}
+        path = F.plot_training_curves(histories, f"{ds}: training curves (MLflow)", out / f"training_{ds}.png")
+        if path is not None:
+            figs.append(Figure(f"Training loss per optimizer step and validation mAP per epoch of every {ds} model (MLflow metric histories).", path, "Training curves"))
+    return figs
+
+
+def split_figures(results: StudyResults, paths: ReportPaths) -> list[Figure]:
+    """The split stage's maps (``reports/figures/split_<dataset>/*.png``)."""
+    figs = []
+    for ds in results.datasets:
+        for png in sorted((paths.split_figures / f"split_{ds}").glob("*.png")):
+            figs.append(Figure(f"Split of {ds}: {png.stem} (original split vs the geographic split used).", png, "Split maps"))
+    return figs
+
+
+# ---------------------------------------------------------------------------- outputs
+
+
+def write_tables(tables: list[Table], directory: Path) -> None:
+    """``<key>.md`` and ``<key>.tex`` per table into ``directory`` (replaced as a whole)."""
+    with atomic_dir(directory) as tmp:
+        for t in tables:
+            (tmp / f"{t.key}.md").write_text(to_markdown(t))
+            (tmp / f"{t.key}.tex").write_text(to_latex(t))
+
+
+def report_meta(results: StudyResults, cfg: TablesConfig) -> list[str]:
+    from m3tr import tracking
+
+    meta = [
+        f"Profile: {results.profile}; datasets: " + ", ".join(results.plan.dataset_label(d) for d in results.datasets),
+        f"Git commit: {tracking.git_commit() or 'not committed'}; DVC experiment: {os.environ.get('DVC_EXP_NAME') or 'workspace'}",
+        f"Paper numbers: {'from ' + cfg.paper_results if results.paper else 'not available (' + cfg.paper_results + ' absent)'}",
+        f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; MLflow: mlflow ui --backend-store-uri sqlite:///mlflow.db",
+    ]
+    return meta
+
+
+def write_report(results: StudyResults, cfg: TablesConfig, paths: ReportPaths = ReportPaths()) -> Report:
+    """Write the tables, figures and HTML report; returns what was written."""
+    tables = build_tables(results)
+    write_tables(tables, paths.tables)
+    figures: list[Figure] = []
+    with atomic_dir(paths.figures) as tmp:
+        figures += pr_figures(results, tmp)
+        if cfg.mlflow:
+            figures += training_figures(results, tmp)
+        qual = qualitative_figure(results, cfg, paths, tmp)
+        if qual is not None:
+            figures.append(qual)
+        names = [f.path.name for f in figures]
+    figures = [Figure(f.caption, paths.figures / n, f.section) for f, n in zip(figures, names)]
+    figures += split_figures(results, paths)
+    write_text(paths.html, render_report("m3tr study: HD map completion", report_meta(results, cfg), tables, figures))
+    log.info("wrote %d tables to %s, %d figures, %s", len(tables), paths.tables, len(figures), paths.html)
+    return Report(tables, figures, paths.html)
+
+
+# ---------------------------------------------------------------------------- MLflow
+
+
+def evaluation_metrics(metrics: dict[str, Any]) -> dict[str, float]:
+    """A metrics file as flat MLflow metrics ``<split>/evaluate/<scenario>/mAP_C``, ``.../AP_C/<cls>``, ...
+
+    The ``evaluate`` level keeps the final evaluation apart from the per-epoch validation
+    curves the trainer logs as ``val/<scenario>/mAP_C``.
+    """
+    split = metrics.get("split") or "eval"
+    out: dict[str, float] = {}
+    for scenario, entry in (metrics.get("scenarios") or {}).items():
+        for name in ("mAP_C", "mAP"):
+            if entry.get(name) is not None:
+                out[f"{split}/evaluate/{scenario}/{name}"] = float(entry[name])
+        for name in ("AP_C", "AP"):
+            for cls in CLASSES:
+                value = (entry.get(name) or {}).get(cls)
+                if value is not None:
+                    out[f"{split}/evaluate/{scenario}/{name}/{cls}"] = float(value)
+    return out
+
+
+def publish_to_mlflow(results: StudyResults, report: Report, paths: ReportPaths = ReportPaths()) -> dict[str, str]:
+    """Log evaluation metrics into the training runs, create the parent run(s), attach the tables.
+
+    Returns:
+        ``{experiment id: parent run id}``.
+    """
+    from m3tr import tracking
+
+    study_id = uuid.uuid4().hex[:12]
+    by_experiment: dict[str, list[tuple[str, dict[str, Any]]]] = {}
+    for name, metrics in results.metrics.items():
+        run_id = metrics.get("run_id")
+        info = tracking.run_info(run_id) if run_id else None
+        if info is None:
+            log.warning("model %s: MLflow run %r not found; its metrics are not logged to MLflow", name, run_id)
+            continue
+        flat = evaluation_metrics(metrics)
+        new = {k: v for k, v in flat.items() if info["metrics"].get(tracking.mlflow_key(k)) != v}
+        if new:
+            tracking.log_metrics_to_run(run_id, new)
+        by_experiment.setdefault(info["experiment_id"], []).append((name, info))
+    label = os.environ.get("DVC_EXP_NAME") or "workspace"
+    parents: dict[str, str] = {}
+    for exp_id, members in by_experiment.items():
+        datasets = sorted({results.plan.models[n].dataset for n, _ in members})
+        parent = tracking.start_run_in_experiment(
+            exp_id, f"study {label} {time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime())}",
+            {"m3tr.role": "study", "m3tr.study_id": study_id, "profile": results.profile, "dataset": ",".join(datasets),
+             "m3tr.runs": ",".join(f"{n}={i['run_id']}" for n, i in members)[:5000]},
+        )
+        parents[exp_id] = parent.run_id
+        adopted = []
+        for name, info in members:
+            if "mlflow.parentRunId" not in info["tags"]:
+                tracking.set_run_tags(info["run_id"], {"mlflow.parentRunId": parent.run_id, "m3tr.study_id": study_id})
+                adopted.append(name)
+        headline = {}
+        for name, _ in members:
+            for scenario, entry in results.metrics[name]["scenarios"].items():
+                if entry.get("mAP_C") is not None:
+                    headline[f"{name}/{scenario}/mAP_C"] = entry["mAP_C"]
+        parent.log_params({"models": ",".join(n for n, _ in members), "adopted": ",".join(adopted) or "none"})
+        parent.log_metrics(headline)
+        tracking.log_artifacts(parent.run_id, paths.tables, "tables")
+        if report.html is not None and Path(report.html).is_file():
+            parent.log_artifact(report.html, "report")
+        for table in report.tables:
+            for i, block in enumerate(b for b in table.blocks if b.source == "ours" and len(b.columns) > 1):
+                tracking.log_table(parent.run_id, block.as_columns(), f"tables/{table.key}_{i}.json")
+        parent.end()
+        log.info("MLflow parent run %s in experiment %s: %d model runs, %d nested now", parent.run_id, exp_id, len(members), len(adopted))
+    report.parent_runs = parents
+    return parents

@@ -1,0 +1,353 @@
+# m3tr default profile: the synthetic world, CPU, the whole study on a small machine.
+# Profiles (profiles/*.yaml) are small override sets on top of this file:
+#   dvc exp run $(m3tr profile tiny)      or      m3tr profile tiny --apply && dvc repro
+# Every section is parsed strictly: an unknown key is an error naming it.
+
+# The datasets of the study. `root` is the dataset root the label stage reads; the
+# synthetic world is generated into data/synth/. Point `root` at a real download
+# (and set `synthetic: false`) to run the same study on real data.
+datasets:
+  av2:
+    kind: av2            # AV2 sensor-dataset layout ({root}/{train,val,test}/{log_id}/...)
+    root: data/synth/av2
+    synthetic: true
+  nuscenes:
+    kind: nuscenes       # nuScenes layout ({root}/{version}/*.json, {root}/maps/expansion/*.json)
+    root: data/synth/nuscenes
+    version: v1.0-synthetic
+    synthetic: true
+
+# The synthetic world in the AV2 sensor layout, written to data/synth/av2 (m3tr/synth/config.py:
+# GenerateConfig). Sensors (1 LiDAR sweep + the ring cameras = one sample) every keyframe_every-th pose.
+generate:
+  seed: 0
+  num_cities: 4
+  city_size_m: 1000.0            # side of each city's square road grid (~1 km^2)
+  block_size_m: [150.0, 220.0]   # junction spacing range
+  drop_edge_fraction: 0.15       # removed grid roads (4-way -> 3-way junctions)
+  one_way_fraction: 0.2
+  curved_fraction: 0.3
+  lanes_per_direction: [1, 3]
+  lane_width_m: [2.8, 3.9]
+  segment_length_m: 30.0
+  crossing_probability: 0.6      # pedestrian crossing per junction approach
+  edge_line_probability: 0.6     # painted SOLID_WHITE road edges (else NONE: kerb only)
+  double_yellow_probability: 0.5
+  logs_per_city: 16
+  hotspots_per_city: 3           # logs start near these points: logs of a city overlap
+  hotspot_radius_m: 200.0
+  log_duration_s: 15.0
+  pose_rate_hz: 10.0
+  keyframe_every: 5              # 2 Hz samples from 10 Hz poses
+  speed_mps: [6.0, 12.0]
+  lane_change_probability: 0.15
+  split_fractions: {train: 0.7, val: 0.15, test: 0.15}   # original split, random by log
+  map_margin_m: 80.0             # local map of a log: elements this close to its trajectory
+  cameras: [ring_front_center, ring_front_left, ring_front_right, ring_rear_left, ring_rear_right, ring_side_left, ring_side_right]
+  image_size_px: [320, 240]      # landscape ring cameras (width, height)
+  front_portrait: true           # ring_front_center is 240 x 320 (portrait), as in AV2
+  camera_offset_ms: 3.0          # camera k fires k * 3 ms after the sweep
+  jpeg_quality: 90
+  lidar_beams: 32
+  lidar_azimuth_steps: 720
+  lidar_max_range_m: 100.0
+  texture_res_m: 0.05
+  view_range_m: 100.0
+  vehicles_per_log: 25
+  ground_height_res_m: 1.0
+  max_slope: 0.03
+  kerb_height_m: 0.15
+  workers: 2                     # processes; the output does not depend on it
+
+# Label conversion of AV2-style roots (m3tr/datasets/config.py: LabelsConfig):
+# map JSON -> Lanelet2 -> five-class vector instances per sample in the ego frame.
+labels:
+  label_style: m3tr              # m3tr (5 classes) | maptrv2 (one divider class, stored as divider_solid; no centerlines)
+  mixed_mark_as: solid           # DASH_SOLID_* / SOLID_DASH_* markings -> solid | dashed
+  patch:
+    x_range_m: [-30.0, 30.0]     # ego frame, x forward
+    y_range_m: [-15.0, 15.0]
+  merge_distance_m: 0.05         # map points closer than this are one Lanelet2 point
+  min_divider_length_m: 1.0
+  divider_boundary_distance_m: 0.5   # dividers lying entirely this close to a road boundary are dropped
+  boundary_lanelet_distance_m: 1.0   # a boundary piece lists the lanelets this close
+  min_boundary_length_m: 0.5
+  min_centerline_length_m: 1.0
+  centerline:
+    max_paths: 64                # cap on root-to-leaf paths per sample (reported in the summary)
+    max_seconds: 0.05            # time cap of the path enumeration per sample
+    dedup_distance_m: 0.5
+    dedup_points: 20
+  ego_match_distance_m: 1.0
+  ego_match_heading_deg: 45.0
+  map_margin_m: 50.0             # samples farther outside their map's extent are skipped (and reported)
+  sample_source: lidar           # lidar (one sample per sweep) | poses (every pose_stride-th ego pose)
+  pose_stride: 10
+  max_samples_per_log: 0         # 0 = all
+  comparison_samples: 500        # samples of the comparison with MapTRv2-style labels (0 = all)
+  comparison_distance_m: 1.0
+
+# The synthetic world rewritten in the nuScenes layout (m3tr/synth/nuscenes_config.py:
+# NuScenesLayoutConfig); the table version is datasets.nuscenes.version.
+generate_nuscenes:
+  source: data/synth/av2         # AV2-layout root read
+  output: data/synth/nuscenes    # nuScenes-layout root written
+  keyframe_every: 1              # every n-th AV2 sweep is a sample (the rest sweeps); the synthetic world's sweeps are 2 Hz already
+  split_seed: 0                  # random scene -> split assignment ({version}/scene_splits.json)
+  split_fractions: {train: 0.7, val: 0.15, test: 0.15}
+  edge_tolerance_m: 0.5          # marked lane boundaries this close to the drivable-area outline are road edges
+  canvas_margin_m: 50.0          # the global frame = city frame shifted so the map starts this far from 0
+
+# nuScenes-layout roots -> five-class instances (m3tr/datasets/nuscenes_config.py:
+# NuScenesLabelConfig). 2D, label frame = LiDAR frame rotated to x forward.
+labels_nuscenes:
+  patch_size_m: [60.0, 30.0]     # x (forward) length, y (left) width: MapTRv2's 30 m x 60 m patch
+  dashed_segment_types: [DOUBLE_DASHED_WHITE]   # lane_divider segment types -> divider_dashed; others solid
+  merge_dividers: true           # join same-class divider pieces meeting end to end
+  min_divider_length_m: 1.0
+  centerline_resolution_m: 1.0   # arcline discretization step
+  max_centerline_paths: 64       # cap on root-to-leaf paths per sample (hits reported in the summary)
+  min_centerline_length_m: 1.0
+  dedupe_tolerance_m: 0.5
+  max_samples: null              # null = all samples
+
+# Train/val/test split and its geographic leakage (m3tr/splits/config.py: SplitConfig).
+# method: original (the dataset's own, leaky) | published (split files) | zones (zones.yaml)
+#         | auto_zones (val/test rectangles chosen per city; the synthetic world).
+# Real AV2 with the published geographic split: method: published,
+#   published_dir: ../shared/data/splits/lilja_geo/argoverse2 (or method: zones with its zones.yaml).
+split:
+  leak_radius_m: 5.0             # a val/test sample this close to a train sample leaks
+  datasets:
+    av2:
+      method: auto_zones
+      published_dir: null        # {train,val,test}.txt, one id per line
+      published_unit: log        # log (AV2 files) | sample (nuScenes files: sample tokens)
+      strict: false              # error (not warning) on ids missing from the data / left unassigned
+      zones: null                # zones file (city -> split -> polygons) for method: zones
+      drop_leaky_train: false    # train logs entering a val/test zone -> split 'drop'
+      auto:
+        fractions: [0.7, 0.15, 0.15]   # target sample shares per city (train, val, test)
+        cell_m: 25.0             # grid of rectangle edges (coarsened to <= 24 lines per axis)
+        max_zones_per_split: 3
+        cut_penalty: 4.0         # weight of samples of logs a zone cuts vs distance to the target
+        margin_m: 5.0            # logs this close to a zone count as cut
+        ensure_nonempty: true    # force one zone for a split that would be empty (tiny worlds)
+    nuscenes:
+      method: auto_zones
+      published_unit: sample
+
+# Map-prior scenario cache (m3tr/scenarios/config.py: ScenariosConfig).
+scenarios:
+  names: [ego_lane_masked, ego_road_masked, boundaries_only, centerlines_only, no_prior,
+          no_centerlines, no_ped_crossings, no_boundaries, no_dividers]
+  ego_scenarios: auto            # auto: only where samples have ego lanelets (not nuScenes-style) | on | off
+  mask_distance_m: 0.5           # masked divider -> boundary, masked element -> crossing propagation
+  mask_boundaries_by_lanelet: false   # ego scenarios: also mask boundaries listing an ego lane/road lanelet
+
+# The detector (m3tr/model/config.py). point_encoder: none = MapTRv2, A + smp = MapEX,
+# C + mmp = M3TR. Default: a LiDAR-pillar BEV small enough to train on 2 CPU cores.
+model:
+  bev_encoder: lidar_bev       # lidar_bev | camera_lss
+  pc_range_m: [-30.0, -15.0, -5.0, 30.0, 15.0, 3.0]   # x_min, y_min, z_min, x_max, y_max, z_max (ego)
+  bev_size: [50, 100]          # H (along y), W (along x): 0.6 m cells
+  bev_levels: 1
+  embed_dim: 64
+  num_heads: 4
+  ffn_dim: 128
+  decoder_layers: 2
+  deform_points: 4
+  dropout: 0.0
+  num_queries: 40              # one-to-one queries (prior element j -> slot j)
+  o2m_k: 2                     # one-to-many repetitions (o2m_k * num_queries queries)
+  num_points: 20
+  point_dims: 3                # 3 = x, y, z (AV2-style), 2 = x, y (nuScenes-style)
+  point_encoder: C             # none | A | B | C
+  o2m_prior: mmp               # smp | mmp
+  lidar:
+    pillar_channels: 32
+    cnn_channels: 64
+    cnn_blocks: 2
+    intensity_scale: 0.00392156862745098   # 1/255: AV2 / nuScenes intensities are 0..255
+  camera:
+    backbone: resnet50
+    weights_path: null         # local torchvision state_dict; nothing is downloaded
+    image_scale: 1.0
+    feature_stride: 16
+    feature_channels: 64
+    depth_m: [1.0, 60.0, 1.0]
+    bev_channels: 128
+  loss:
+    cls: 2.0
+    pts: 5.0
+    dir: 0.005
+    seg: 1.0
+    seg_pos_weight: 4.0
+    o2m: 1.0
+    focal_alpha: 0.25
+    focal_gamma: 2.0
+    cost_cls: 2.0
+    cost_pts: 5.0
+
+# Training (m3tr/training/config.py: TrainConfig). AdamW + warm-up/cosine schedule,
+# checkpoints every epoch (models/<name>/checkpoint.pt, resumed after a kill), best.pt
+# by validation mAP^C. Multi-GPU: torchrun --nproc_per_node N stages/train.py --model NAME.
+train:
+  epochs: 12
+  batch_size: 2                # per process
+  grad_accum_steps: 1          # effective batch = batch_size x grad_accum_steps x processes
+  lr: 6.0e-4
+  weight_decay: 0.01
+  backbone_lr_mult: 0.1        # parameters under backbone_prefixes (the camera ResNet)
+  backbone_prefixes: [bev_encoder.backbone]
+  warmup_steps: 50
+  warmup_start_factor: 0.3333
+  min_lr_ratio: 0.001
+  grad_clip_norm: 35.0
+  amp: true                    # float16 autocast on CUDA only
+  seed: 0
+  deterministic: true
+  device: auto                 # auto | cpu | cuda
+  num_workers: 0
+  cache_lidar: true            # keep every (cropped) LiDAR sweep in memory
+  checkpoint_every_steps: 0    # also checkpoint every N optimizer steps (0: per epoch only)
+  log_every_steps: 1
+  val_every_epochs: 1
+  val_max_samples: null        # null: the whole val split
+  max_steps_per_epoch: null
+  max_train_samples: null
+  best_metric: mAP_C           # mAP_C | mAP (mean over the model's eval scenarios)
+
+# Prediction of the eval split (m3tr/training/config.py: PredictConfig):
+# predictions/<name>/predictions.parquet, every eval scenario of the model.
+predict:
+  split: val                   # val | test
+  checkpoint: best             # best | last
+  batch_size: 4
+  device: auto
+  score_threshold: 0.0         # 0 keeps every O2O query (AP needs the low scores too)
+  max_samples: null
+
+# Evaluation (m3tr/evaluation/config.py: EvaluateConfig): MapTR's Chamfer AP and M3TR's
+# mAP^C per scenario -> metrics/<name>.json (with precision-recall curves).
+evaluate:
+  thresholds_m: [0.5, 1.0, 1.5]
+  num_sample_points: 100       # arc-length resampling of every element
+  dims:                        # distance dimensions per dataset (3: x, y, z; 2: x, y)
+    av2: 3
+    nuscenes: 2
+  max_predictions_per_sample: null   # top-K by score per sample; null: all
+  split: val                   # val | test
+
+# The trained models (m3tr/training/config.py: ModelSpec): name -> method preset
+# (maptrv2 | mapex | m3tr | m3tr_b_smp | m3tr_c_smp; overrides of `model:`), regime
+# (expert | generalist | generalist_naive | no_prior), scenarios (expert: exactly one;
+# empty: every scenario of the dataset), dataset, optional eval_scenarios and
+# per-model `model:` / `train:` overrides.
+models:
+  maptrv2:
+    method: maptrv2
+    regime: no_prior
+    dataset: av2
+  m3tr_expert_ego_lane_masked:
+    method: m3tr
+    regime: expert
+    scenarios: [ego_lane_masked]
+    dataset: av2
+  m3tr_generalist:
+    method: m3tr
+    regime: generalist
+    dataset: av2
+  # The rest of the study (every model a report table needs; `check` verifies the list).
+  # AV2-style experts of the evaluated scenarios (the no_prior expert is maptrv2):
+  m3tr_expert_ego_road_masked:
+    method: m3tr
+    regime: expert
+    scenarios: [ego_road_masked]
+    dataset: av2
+  m3tr_expert_boundaries_only:
+    method: m3tr
+    regime: expert
+    scenarios: [boundaries_only]
+    dataset: av2
+  m3tr_expert_centerlines_only:
+    method: m3tr
+    regime: expert
+    scenarios: [centerlines_only]
+    dataset: av2
+  mapex_expert_ego_lane_masked:
+    method: mapex
+    regime: expert
+    scenarios: [ego_lane_masked]
+    dataset: av2
+  mapex_expert_ego_road_masked:
+    method: mapex
+    regime: expert
+    scenarios: [ego_road_masked]
+    dataset: av2
+  mapex_expert_boundaries_only:
+    method: mapex
+    regime: expert
+    scenarios: [boundaries_only]
+    dataset: av2
+  mapex_expert_centerlines_only:
+    method: mapex
+    regime: expert
+    scenarios: [centerlines_only]
+    dataset: av2
+  # Ablations: generalist without masking augmentation; query encoders B and C without MMP.
+  m3tr_generalist_naive:
+    method: m3tr
+    regime: generalist_naive
+    dataset: av2
+  m3tr_b_smp_expert_ego_lane_masked:
+    method: m3tr_b_smp
+    regime: expert
+    scenarios: [ego_lane_masked]
+    dataset: av2
+  m3tr_c_smp_expert_ego_lane_masked:
+    method: m3tr_c_smp
+    regime: expert
+    scenarios: [ego_lane_masked]
+    dataset: av2
+  # nuScenes-style study (no ego-lane scenarios): 7 scenarios for the generalist.
+  nuscenes_maptrv2:
+    method: maptrv2
+    regime: no_prior
+    dataset: nuscenes
+  nuscenes_mapex_expert_boundaries_only:
+    method: mapex
+    regime: expert
+    scenarios: [boundaries_only]
+    dataset: nuscenes
+  nuscenes_mapex_expert_centerlines_only:
+    method: mapex
+    regime: expert
+    scenarios: [centerlines_only]
+    dataset: nuscenes
+  nuscenes_m3tr_expert_boundaries_only:
+    method: m3tr
+    regime: expert
+    scenarios: [boundaries_only]
+    dataset: nuscenes
+  nuscenes_m3tr_expert_centerlines_only:
+    method: m3tr
+    regime: expert
+    scenarios: [centerlines_only]
+    dataset: nuscenes
+  nuscenes_m3tr_generalist:
+    method: m3tr
+    regime: generalist
+    dataset: nuscenes
+
+# The report stage (`tables`): the paper's six tables, figures, reports/index.html.
+tables:
+  profile: default             # printed on every table; profiles set their own name
+  datasets: [av2, nuscenes]    # datasets whose tables are filled (the others say so)
+  paper_results: ../shared/paper/m3tr_results.yaml   # absent: our numbers only
+  qualitative:
+    dataset: av2
+    sample_id: null            # null: the evaluated sample with the most map elements
+    scenarios: [ego_lane_masked, ego_road_masked, boundaries_only, centerlines_only]
+    score_threshold: 0.3
+  mlflow: true                 # metrics into the training runs, parent run, tables as artifacts

@@ -1,0 +1,41 @@
+"""Stage ``check``: validate the whole study before anything is generated or trained.
+
+DVC runs this stage first (it is the first stage of ``dvc.yaml`` and depends on nothing
+but parameters), so a ``params.yaml`` naming an unknown method, regime, scenario or
+dataset, or a report table needing a model the ``models:`` section does not train, fails
+the ``dvc repro`` / ``dvc exp run`` at its start with a message naming it.
+
+Writes ``reports/study_plan.json``: every model and which table role it plays.
+
+Usage: ``python stages/check.py``
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from m3tr.config import ConfigError
+from m3tr.io import write_json
+from m3tr.reports.study import check_study
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--params", default="params.yaml")
+    parser.add_argument("--out", default="reports/study_plan.json")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        plan = check_study(args.params)
+    except (ConfigError, ValueError) as err:
+        print(f"study check failed: {err}", file=sys.stderr)
+        return 2
+    write_json(args.out, plan)
+    logging.info("study plan: %d models, %d tables -> %s", len(plan["models"]), len(plan["tables"]), args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,390 @@
+"""The report stage: tables from hand-made metrics files, the study check, the HTML, MLflow."""
+
+from __future__ import annotations
+
+import json
+import re
+import zlib
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+import yaml
+
+from conftest import PAPER_RESULTS
+from m3tr.config import ConfigError
+from m3tr.constants import CLASS_SCENARIOS, CLASSES, SCENARIOS
+from m3tr.reports.figures import find_pr_curves
+from m3tr.reports.labels import label_features
+from m3tr.reports.report import ReportPaths, collect_results, publish_to_mlflow, write_report
+from m3tr.reports.study import EVAL_SCENARIOS, check_study
+from m3tr.schema import write_table
+
+DATASETS = {
+    "av2": {"kind": "av2", "root": "data/synth/av2", "synthetic": True},
+    "nuscenes": {"kind": "nuscenes", "root": "data/synth/nuscenes", "version": "v1.0-synthetic", "synthetic": True},
+}
+
+
+def study_models() -> dict[str, dict]:
+    """Every model the six tables need, named like the study's params.yaml."""
+    models = {}
+    for ds, scenarios in EVAL_SCENARIOS.items():
+        models[f"{ds}_maptrv2"] = {"method": "maptrv2", "regime": "no_prior", "dataset": ds}
+        for s in scenarios:
+            for method in ("mapex", "m3tr"):
+                models[f"{ds}_{method}_{s}"] = {"method": method, "regime": "expert", "scenarios": [s], "dataset": ds}
+        models[f"{ds}_m3tr_generalist"] = {"method": "m3tr", "regime": "generalist", "dataset": ds}
+        if ds == "av2":
+            models["av2_m3tr_naive"] = {"method": "m3tr", "regime": "generalist_naive", "dataset": ds}
+            for method in ("m3tr_b_smp", "m3tr_c_smp"):
+                models[f"av2_{method}_ego_lane_masked"] = {
+                    "method": method, "regime": "expert", "scenarios": ["ego_lane_masked"], "dataset": ds}
+    return models
+
+
+def value(model: str, scenario: str, cls: str) -> float:
+    """A deterministic, distinct AP in [0, 1) per (model, scenario, class)."""
+    return (zlib.crc32(f"{model}/{scenario}/{cls}".encode()) % 1000) / 1000.0
+
+
+def fake_metrics(name: str, spec: dict, run_id: str | None) -> dict:
+    kind = DATASETS[spec["dataset"]]["kind"]
+    all_scenarios = SCENARIOS if kind == "av2" else CLASS_SCENARIOS
+    scenarios = spec.get("scenarios") or list(all_scenarios)
+    if spec["regime"] == "no_prior":
+        scenarios = list(all_scenarios)
+    entries = {}
+    for s in scenarios:
+        ap_c = {c: (None if (s == "boundaries_only" and c == "boundary") else value(name, s, c)) for c in CLASSES}
+        present = [v for v in ap_c.values() if v is not None]
+        entries[s] = {
+            "mAP_C": sum(present) / len(present), "AP_C": ap_c,
+            "mAP": 0.5, "AP": {c: 0.5 for c in CLASSES},
+            "AP_C_by_threshold": {}, "counts": {},
+        }
+    return {"model": name, "dataset": spec["dataset"], "split": "test", "run_id": run_id,
+            "params": {"thresholds_m": [0.5, 1.0, 1.5]}, "scenarios": entries}
+
+
+MINI_PAPER = {
+    "classes": list(CLASSES),
+    "training_notes": "paper schedule",
+    "av2_map_completion": {
+        "description": "Table eval_av2", "metric": "AP_C", "dataset": "av2",
+        "rows": [
+            {"method": "maptrv2", "scenario": "no_prior", "AP": [37.9, 55.0, 49.7, 48.2, 41.7], "mAP": 46.5},
+            {"method": "mapex_expert", "scenario": "ego_lane_masked", "AP": [45.3, 64.5, 53.4, 52.8, 44.9], "mAP": 52.2},
+            {"method": "m3tr_expert", "scenario": "ego_lane_masked", "AP": [51.7, 69.4, 56.3, 55.4, 49.7], "mAP": 56.5},
+        ],
+    },
+}
+
+
+@pytest.fixture()
+def study(tmp_path: Path):
+    """A study directory with params, metrics of every model, and the paths of the report."""
+    models = study_models()
+    params = {
+        "datasets": DATASETS,
+        "models": models,
+        "train": {"epochs": 3},
+        "tables": {"profile": "unit", "datasets": ["av2", "nuscenes"], "paper_results": str(tmp_path / "paper.yaml"),
+                   "mlflow": False},
+    }
+    (tmp_path / "paper.yaml").write_text(yaml.safe_dump(MINI_PAPER))
+    paths = ReportPaths(
+        metrics=tmp_path / "metrics", labels=tmp_path / "labels", split=tmp_path / "split",
+        scenarios=tmp_path / "scenarios", predictions=tmp_path / "predictions",
+        split_figures=tmp_path / "reports" / "figures", tables=tmp_path / "reports" / "tables",
+        figures=tmp_path / "reports" / "figures" / "study", html=tmp_path / "reports" / "index.html",
+    )
+    paths.metrics.mkdir()
+    for i, (name, spec) in enumerate(models.items()):
+        (paths.metrics / f"{name}.json").write_text(json.dumps(fake_metrics(name, spec, f"{i:032x}")))
+    return params, paths
+
+
+def _table(paths: ReportPaths, stem: str) -> str:
+    return (paths.tables / f"{stem}.md").read_text()
+
+
+def _row(md: str, method: str, scenario: str, block: str = "Ours") -> list[str]:
+    """Cells of the first row with this method and scenario in the first block whose title starts with ``block``."""
+    tables = [t for t in re.split(r"\n## ", md)[1:] if t.startswith(block)]
+    for line in tables[0].splitlines():
+        cells = [c.strip() for c in re.split(r"(?<!\\)\|", line.strip().strip("|"))]
+        if len(cells) > 2 and cells[0] == method and cells[1] == scenario:
+            return cells
+    raise AssertionError(f"no row {method} / {scenario} in block {block}")
+
+
+def test_six_tables_with_our_and_the_papers_numbers(study):
+    params, paths = study
+    results, cfg = collect_results(params, paths)
+    report = write_report(results, cfg, paths)
+    stems = sorted(p.stem for p in paths.tables.glob("*.md"))
+    assert stems == sorted(t.key for t in report.tables) and len(stems) == 7  # claims + six tables
+    assert sorted(p.stem for p in paths.tables.glob("*.tex")) == stems
+
+    md = _table(paths, "table1_av2_map_completion")
+    row = _row(md, "M3TR expert", "ego_lane_masked")
+    expect = [f"{100 * value('av2_m3tr_ego_lane_masked', 'ego_lane_masked', c):.1f}" for c in CLASSES]
+    assert row[2:7] == expect
+    mapex = _row(md, "MapEX expert", "ego_lane_masked")
+    assert row[8] == f"{float(row[7]) - float(mapex[7]):+.1f}"  # delta vs MapEX, percentage points
+    assert row[9] == "O(\\|M_P\\|) = 5" and row[10] == "no"
+    gen = _row(md, "M3TR generalist", "mean")
+    assert gen[9] == "O(1) = 1" and gen[10] == "yes"
+    # the no_prior row of the experts is MapTRv2's, with MapTRv2's run id
+    assert _row(md, "MapEX expert", "no_prior")[2:8] == _row(md, "MapTRv2", "no_prior")[2:8]
+    run_ids = json.loads((paths.metrics / "av2_maptrv2.json").read_text())["run_id"]
+    assert _row(md, "MapEX expert", "no_prior")[-1] == run_ids
+    # mean over scenarios ignores absent classes (boundary under boundaries_only)
+    rows = [_row(md, "M3TR expert", s) for s in EVAL_SCENARIOS["av2"] + ("no_prior",)]
+    boundary = [float(r[4]) for r in rows if r[4] != "–"]
+    assert len(boundary) == 4
+    assert float(_row(md, "M3TR expert", "mean")[4]) == pytest.approx(sum(boundary) / 4, abs=0.06)
+    # provenance on the table: dataset nature, profile, split, epochs
+    assert "synthetic" in md and "Profile: unit" in md and "split: test" in md
+    assert row[11] == "3"
+    # the paper block beside ours
+    assert "## Paper: av2" in md and "56.5" in md and "Side by side" in md
+    assert _row(md, "M3TR expert", "ego_lane_masked", block="Paper")[7] == "56.5"
+
+    enc = _table(paths, "table3_query_encoder_ablation")
+    assert "av2_m3tr_b_smp_ego_lane_masked" in enc and "av2_m3tr_c_smp_ego_lane_masked" in enc
+    nus = _table(paths, "table4_nuscenes_map_completion")
+    assert "ego_lane_masked" not in nus.split("## Ours: nuscenes")[1].split("## ")[0] and "boundaries_only" in nus
+    tex = (paths.tables / "table1_av2_map_completion.tex").read_text()
+    assert "\\begin{tabular}" in tex and "$^C$" in tex and "\\_" in tex
+
+
+def test_missing_paper_file_omits_the_paper_blocks(study):
+    params, paths = study
+    params["tables"]["paper_results"] = str(paths.metrics.parent / "does_not_exist.yaml")
+    results, cfg = collect_results(params, paths)
+    write_report(results, cfg, paths)
+    for md in paths.tables.glob("*.md"):
+        assert "## Paper" not in md.read_text(), md.name
+    assert "52.3" not in _table(paths, "table1_av2_map_completion").split("## Ours")[0]
+
+
+@pytest.mark.skipif(not PAPER_RESULTS.is_file(), reason=f"paper results not available at {PAPER_RESULTS}")
+def test_the_published_paper_file_fills_every_paper_block(study):
+    params, paths = study
+    params["tables"]["paper_results"] = str(PAPER_RESULTS)
+    results, cfg = collect_results(params, paths)
+    report = write_report(results, cfg, paths)
+    assert all(any(b.source == "paper" for b in t.blocks) for t in report.tables if t.key != "claims")
+    md = _table(paths, "table2_masking_ablation")
+    assert _row(md, "M3TR generalist, naive (no masking augmentation)", "mean", block="Paper")[7] == "51.5"
+
+
+def test_html_report_is_self_contained(study):
+    params, paths = study
+    split_dir = paths.split_figures / "split_av2"
+    split_dir.mkdir(parents=True)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [0, 1])
+    fig.savefig(split_dir / "split_av2_city.png")
+    plt.close(fig)
+    results, cfg = collect_results(params, paths)
+    report = write_report(results, cfg, paths)
+    page = paths.html.read_text()
+    assert page.startswith("<!DOCTYPE html>")
+    for t in report.tables:
+        assert f'id="{t.key}"' in page
+    assert re.search(r'src="data:image/png;base64,[A-Za-z0-9+/=]{100,}"', page)
+    assert not re.search(r'(src|href)="(https?:)?//', page)
+    assert "<script" not in page and "@import" not in page and "<link" not in page
+
+
+def test_check_names_a_missing_table_model(study):
+    params, _ = study
+    del params["models"]["av2_m3tr_naive"]
+    with pytest.raises(ConfigError, match="generalist_naive on dataset av2"):
+        check_study(params)
+    # a study that reports only nuScenes does not need the AV2 ablation models
+    params["tables"]["datasets"] = ["nuscenes"]
+    plan = check_study(params)
+    assert set(plan["tables"]) == {"nuscenes_map_completion"}
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m["av2_maptrv2"].update(dataset="kitti"), "unknown dataset 'kitti'"),
+        (lambda m: m["av2_maptrv2"].update(method="maptr9"), "maptr9"),
+        (lambda m: m["av2_m3tr_ego_lane_masked"].update(scenarios=["rainy"]), "rainy"),
+        (lambda m: m["nuscenes_m3tr_generalist"].update(scenarios=["ego_lane_masked"]), "not defined for dataset 'nuscenes'"),
+    ],
+)
+def test_check_names_unknown_dataset_method_scenario(study, edit, message):
+    params, _ = study
+    edit(params["models"])
+    with pytest.raises((ConfigError, ValueError), match=message):
+        check_study(params)
+
+
+def test_check_rejects_unknown_report_dataset(study):
+    params, _ = study
+    params["tables"]["datasets"] = ["av2", "waymo"]
+    with pytest.raises(ConfigError, match="waymo"):
+        check_study(params)
+
+
+def test_label_features_measured_from_tables(tmp_path: Path):
+    pts3 = [[[0.0, 0.0, 0.0], [5.0, 0.0, 0.4]]]
+    instances = pa.table({
+        "sample_id": ["s"] * 3, "instance_id": pa.array([0, 1, 2], pa.int32()),
+        "cls": ["divider_solid", "centerline", "boundary"], "points": pts3 * 3,
+        "closed": [False] * 3, "lanelet_ids": [[1]] * 3,
+    })
+    write_table(instances, tmp_path / "labels" / "instances.parquet", "instances")
+    (tmp_path / "split").mkdir()
+    (tmp_path / "split" / "leakage.json").write_text(json.dumps(
+        {"method": "auto_zones", "split": {"val/leak_share@5m": 0.0}, "original": {"val/leak_share@5m": 0.8}}))
+    feats = label_features(tmp_path / "labels", tmp_path / "split")
+    assert feats["fixed_gt_artifacts"] is None  # no summary.json: not measured
+    (tmp_path / "labels" / "summary.json").write_text(json.dumps(
+        {"params": {"dedup_points": 20}, "n_dividers_dropped_near_boundary": 12}))
+    feats = label_features(tmp_path / "labels", tmp_path / "split")
+    assert feats["fixed_gt_artifacts"] is True
+    assert feats["evidence"]["fixed_gt_artifacts"] == "summary.json: n_dividers_dropped_near_boundary=12"
+    assert feats["divider_types"] is False  # no dashed divider
+    assert feats["lane_centerlines"] is True
+    assert feats["instances_3d"] is True
+    assert feats["geographic_split"] is True and "80.0%" in feats["evidence"]["geographic_split"]
+    assert label_features(tmp_path / "nothing") is None
+
+
+def test_pr_curves_read_from_the_evaluation_layout():
+    recall = [i / 100 for i in range(101)]
+    metrics = {"scenarios": {"ego_lane_masked": {"pr_curves": {
+        "recall": recall,
+        "completion": {"boundary": {"0.5": [1.0] * 101, "1.0": [0.5] * 101}},
+        "all": {"boundary": {"1.0": [0.2] * 101}},
+    }}}}
+    curves = find_pr_curves(metrics, "ego_lane_masked", "AP_C")
+    assert set(curves) == {"boundary"} and set(curves["boundary"]) == {"0.5", "1.0"}
+    rec, prec = curves["boundary"]["1.0"]
+    assert len(rec) == 101 and prec[0] == 0.5
+    assert find_pr_curves(metrics, "ego_lane_masked", "AP")["boundary"]["1.0"][1][0] == 0.2
+    assert find_pr_curves(metrics, "no_prior") == {}
+
+
+def test_mlflow_parent_run_adopts_new_training_runs(study, tmp_path, monkeypatch):
+    mlflow = pytest.importorskip("mlflow")
+    from m3tr import tracking
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'mlflow.db'}")
+    monkeypatch.chdir(tmp_path)
+    params, paths = study
+    params["tables"]["mlflow"] = True
+    params["tables"]["datasets"] = ["nuscenes"]  # 7 models keep the test fast
+    runs = {}
+    for name, spec in params["models"].items():
+        if spec["dataset"] != "nuscenes":
+            continue
+        run = tracking.start_run(spec["dataset"], name, tags={"method": spec["method"], "regime": spec["regime"]})
+        run.end()
+        runs[name] = run.run_id
+        (paths.metrics / f"{name}.json").write_text(json.dumps(fake_metrics(name, spec, run.run_id)))
+    results, cfg = collect_results(params, paths)
+    report = write_report(results, cfg, paths)
+    parents = publish_to_mlflow(results, report, paths)
+    assert len(parents) == 1  # one parent per experiment the runs live in (m3tr/nuscenes)
+    client = mlflow.tracking.MlflowClient()
+    for name, run_id in runs.items():
+        run = client.get_run(run_id)
+        assert run.data.tags["mlflow.parentRunId"] in parents.values()
+        scenario = (params["models"][name].get("scenarios") or ["no_prior"])[0]
+        assert run.data.metrics[f"test/evaluate/{scenario}/mAP_C"] == pytest.approx(
+            json.loads((paths.metrics / f"{name}.json").read_text())["scenarios"][scenario]["mAP_C"])
+    parent = client.get_run(next(iter(parents.values())))
+    assert parent.data.tags["m3tr.role"] == "study"
+    artifacts = [a.path for a in client.list_artifacts(parent.info.run_id, "tables")]
+    assert any(a.endswith("table4_nuscenes_map_completion.md") for a in artifacts)
+    assert any(a.endswith(".json") for a in artifacts)  # mlflow.log_table
+    # a second report: a new parent, but runs keep the study that trained them
+    again = publish_to_mlflow(results, report, paths)
+    assert set(again.values()).isdisjoint(parents.values())
+    assert client.get_run(runs["nuscenes_maptrv2"]).data.tags["mlflow.parentRunId"] in parents.values()
+    history = client.get_metric_history(runs["nuscenes_maptrv2"], "test/evaluate/no_prior/mAP_C")
+    assert len(history) == 1  # unchanged metrics are not logged twice
+
+
+def test_check_rejects_predicting_one_split_and_evaluating_another(study):
+    params, _ = study
+    params["predict"] = {"split": "val"}
+    params["evaluate"] = {"split": "test"}
+    with pytest.raises(ConfigError, match="predict.split is 'val' but evaluate.split is 'test'"):
+        check_study(params)
+
+
+def test_claims_are_checked_on_our_numbers(study):
+    params, paths = study
+    level = {"maptrv2": 0.30, "mapex": 0.40, "m3tr": 0.50, "generalist": 0.495, "generalist_naive": 0.45}
+    for name, spec in params["models"].items():
+        path = paths.metrics / f"{name}.json"
+        metrics = json.loads(path.read_text())
+        key = spec["regime"] if spec["regime"].startswith("generalist") else spec["method"]
+        for entry in metrics["scenarios"].values():
+            entry["mAP_C"] = level.get(key, 0.1)
+        path.write_text(json.dumps(metrics))
+    results, cfg = collect_results(params, paths)
+    claims = write_report(results, cfg, paths).tables[0]
+    assert claims.key == "claims"
+    verdicts = [row[-1] for row in claims.blocks[0].rows]  # av2
+    assert verdicts == ["yes", "yes", "yes", "yes"]
+    assert "generalist 49.5 vs experts 46.0" in claims.blocks[0].rows[2][1]  # (4 x 50 + 30) / 5
+    # a generalist far below the experts does not match them, nor help the no-prior case
+    level["generalist"] = 0.2
+    for name, spec in params["models"].items():
+        if spec["regime"] == "generalist":
+            path = paths.metrics / f"{name}.json"
+            metrics = json.loads(path.read_text())
+            for entry in metrics["scenarios"].values():
+                entry["mAP_C"] = 0.2
+            path.write_text(json.dumps(metrics))
+    results, cfg = collect_results(params, paths)
+    rows = write_report(results, cfg, paths).tables[0].blocks[0].rows
+    assert [r[-1] for r in rows] == ["yes", "yes", "no", "no"]
+    # models that learned nothing (all 0) give no verdict rather than a spurious "yes"
+    for path in paths.metrics.glob("*.json"):
+        metrics = json.loads(path.read_text())
+        for entry in metrics["scenarios"].values():
+            entry["mAP_C"] = 0.0
+        path.write_text(json.dumps(metrics))
+    results, cfg = collect_results(params, paths)
+    rows = write_report(results, cfg, paths).tables[0].blocks[0].rows
+    assert [r[-1] for r in rows] == ["n/a"] * 4
+
+
+def test_check_stage_fails_with_the_message(study, tmp_path, capsys):
+    import importlib.util
+
+    from conftest import REPO
+
+    spec = importlib.util.spec_from_file_location("check_stage", REPO / "stages" / "check.py")
+    stage = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(stage)
+    params, _ = study
+    good = tmp_path / "params.yaml"
+    good.write_text(yaml.safe_dump(params))
+    assert stage.main(["--params", str(good), "--out", str(tmp_path / "plan.json")]) == 0
+    plan = json.loads((tmp_path / "plan.json").read_text())
+    assert plan["tables"]["av2_query_encoder_ablation"]["m3tr_b_smp expert of scenario ego_lane_masked on dataset av2"] == \
+        "av2_m3tr_b_smp_ego_lane_masked"
+    params["models"]["av2_maptrv2"]["regime"] = "oracle"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(params))
+    assert stage.main(["--params", str(bad), "--out", str(tmp_path / "plan2.json")]) == 2
+    assert "oracle" in capsys.readouterr().err
+    assert not (tmp_path / "plan2.json").exists()
