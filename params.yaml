@@ -192,15 +192,18 @@ model:
 # Training (m3tr/training/config.py: TrainConfig). AdamW + warm-up/cosine schedule,
 # checkpoints every epoch (models/<name>/checkpoint.pt, resumed after a kill), best.pt
 # by validation mAP^C. Multi-GPU: torchrun --nproc_per_node N stages/train.py --model NAME.
+# The default budget is bounded so that the 19 models of the study train in about an hour
+# on a 2-core CPU (3 x 60 optimizer steps each); models learn little in that budget. The
+# paper profile (profiles/paper.yaml) and GPU users lift it (epochs, max_steps_per_epoch: null).
 train:
-  epochs: 12
+  epochs: 3
   batch_size: 2                # per process
   grad_accum_steps: 1          # effective batch = batch_size x grad_accum_steps x processes
   lr: 6.0e-4
   weight_decay: 0.01
   backbone_lr_mult: 0.1        # parameters under backbone_prefixes (the camera ResNet)
   backbone_prefixes: [bev_encoder.backbone]
-  warmup_steps: 50
+  warmup_steps: 20
   warmup_start_factor: 0.3333
   min_lr_ratio: 0.001
   grad_clip_norm: 35.0
@@ -213,8 +216,8 @@ train:
   checkpoint_every_steps: 0    # also checkpoint every N optimizer steps (0: per epoch only)
   log_every_steps: 1
   val_every_epochs: 1
-  val_max_samples: null        # null: the whole val split
-  max_steps_per_epoch: null
+  val_max_samples: 40          # per-epoch validation subset (null: the whole val split); evaluate@ uses all
+  max_steps_per_epoch: 60      # null: every training sample once per epoch
   max_train_samples: null
   best_metric: mAP_C           # mAP_C | mAP (mean over the model's eval scenarios)
 

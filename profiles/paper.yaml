@@ -18,3 +18,8 @@ model:
     bev_channels: 256
 tables:
   profile: paper
+train:                         # the paper's schedule: 24 epochs on AV2 over the whole training split
+  epochs: 24                   # (nuScenes-style models train 54: -S ++models.<name>.train.epochs=54)
+  max_steps_per_epoch: null
+  val_max_samples: null
+  warmup_steps: 500
