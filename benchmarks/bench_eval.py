@@ -12,7 +12,10 @@ pair, Python loops) runs on the first ``--ref-samples`` samples; its time is ext
 per sample to the full workload (it is linear in the number of samples), which the output
 says. Both implementations are run on that subset and must give identical results.
 
-    python benchmarks/bench_eval.py [--samples 6000] [--ref-samples 150] [--threads 1]
+    python benchmarks/bench_eval.py [--samples 6000] [--ref-samples 150] [--threads 1|2]
+
+``--threads 2`` runs our pair distances on two threads (each with single-threaded torch
+operations); the reference always runs on one.
 """
 
 from __future__ import annotations
@@ -158,7 +161,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=6000)
     parser.add_argument("--ref-samples", type=int, default=150, help="samples the reference runs on")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (the reference uses one)")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="threads of our evaluation (torch.set_num_threads; the reference is single-threaded)",
+    )
     parser.add_argument("--dims", type=int, default=3, choices=(2, 3))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

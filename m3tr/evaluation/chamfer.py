@@ -2,16 +2,18 @@
 
 Chamfer distance as in MapTR: ``(mean_p min_g |p - g| + mean_g min_p |p - g|) / 2``.
 Only pairs that can matter are computed exactly: a pair whose bounding boxes are farther
-apart than the largest threshold, or whose cheaper lower bound (each point's distance to
-the other element's bounding box, averaged the same way) exceeds it, has a Chamfer
-distance above every threshold and is dropped; this never changes a match (see
-:mod:`m3tr.evaluation.ap`). The remaining pairs are computed with one float32 batched
-matrix product per chunk on coordinates centred at the prediction, together with a
-rigorous error interval (:func:`chamfer_batch_bounded`). A pair whose interval leaves a
-decision open (it contains a threshold, or overlaps the interval of another candidate of
-the same prediction) is recomputed in float64 from explicit point differences (the
-formula of ``scipy.spatial.distance.cdist``), so every decision is that of exact
-arithmetic on the resampled points.
+apart than the largest threshold, or whose lower bound from the boxes of consecutive point
+chunks (coarse chunks first, then fine ones) exceeds it, has a Chamfer distance above every
+threshold and is dropped; this never changes a match (see :mod:`m3tr.evaluation.ap`). The
+remaining pairs are computed with one float32 batched matrix product per few dozen pairs,
+on coordinates centred at the middle of the evaluated points, together with a rigorous
+error interval (:func:`chamfer_batch_bounded`). A pair whose interval leaves a decision
+open (it contains a threshold, or overlaps the interval of another candidate of the same
+prediction) is recomputed in float64 from explicit point differences (the formula of
+``scipy.spatial.distance.cdist``), so every decision is that of exact arithmetic on the
+resampled points. Ego-frame coordinates (tens of metres) keep the float32 intervals far
+narrower than the gaps between thresholds; far larger coordinates only send more pairs to
+the float64 recheck.
 """
 
 from __future__ import annotations
@@ -25,8 +27,15 @@ NDArrayInt = NDArray[np.integer]
 
 #: Pruning margin on lower bounds (metres); far above float64 rounding of the bounds.
 PRUNE_MARGIN_M = 1e-9
-#: Allowance for float32 rounding in the point-to-box bound (metres).
-LB_MARGIN_M = 1e-3
+#: Relative allowance for the float32 rounding of the chunk-box lower bounds (far above
+#: the few ulps of their arithmetic; the box corners themselves are rounded outwards).
+BOUND_RTOL = 1e-5
+#: Points per chunk box of the successive chunk-box lower bounds (coarse first).
+CHUNK_POINTS = (20, 10)
+#: Pairs per step of the lower bounds (bounds memory).
+BOUND_PAIRS_PER_BATCH = 16384
+#: Pairs per batched float32 product (keeps the (B, N, M) product in cache).
+PAIRS_PER_PRODUCT = 32
 #: Unit roundoff of float32.
 U32 = 2.0**-24
 #: Bound factor on the error of a float32 squared distance, relative to (|p| + |g|)^2
@@ -66,29 +75,6 @@ def box_gap(
     for d in range(1, gap.shape[1]):
         sq += gap[:, d] * gap[:, d]
     return np.sqrt(sq)
-
-
-def _point_box_mean(pts: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """(B,) mean distance of (B, D, N) points (coordinate-major) to (B, D) boxes."""
-    gap = torch.clamp(lo[:, :, None] - pts, min=0.0) + torch.clamp(pts - hi[:, :, None], min=0.0)
-    return gap.square_().sum(1).sqrt_().mean(-1)
-
-
-def chamfer_lower_bound(
-    a: torch.Tensor, b: torch.Tensor, a_lo, a_hi, b_lo, b_hi
-) -> torch.Tensor:
-    """Lower bound of the Chamfer distance from point-to-box distances.
-
-    Every point of ``b`` lies in ``b``'s box, so ``min_g |p - g| >= dist(p, box(b))``.
-
-    Args:
-        a: (B, D, N) points, coordinate-major; b: (B, D, M) points; ``*_lo``, ``*_hi``:
-            (B, D) their boxes.
-
-    Returns:
-        (B,) bound, <= the Chamfer distance of each pair (up to the rounding of the dtype).
-    """
-    return (_point_box_mean(a, b_lo, b_hi) + _point_box_mean(b, a_lo, a_hi)) / 2
 
 
 def _sq_norm(x: torch.Tensor) -> torch.Tensor:
@@ -175,6 +161,114 @@ def chamfer_batch_exact(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (d.amin(2).mean(1) + d.amin(1).mean(1)) / 2
 
 
+def chunk_boxes(cm: torch.Tensor, chunk_points: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bounding boxes of consecutive chunks of each element's points, in float32.
+
+    The float32 corners are rounded outwards (one ulp), so each box contains its points.
+
+    Args:
+        cm: (E, D, N) float64 points, coordinate-major.
+        chunk_points: points per chunk (the last chunk may be shorter).
+
+    Returns:
+        ``(lo, hi, weight)``: (E, D, C) float32 box corners and (C,) float32 share of the
+        element's points in each chunk.
+    """
+    e, d, n = cm.shape
+    starts = list(range(0, n, chunk_points))
+    if n % chunk_points == 0:
+        view = cm.view(e, d, n // chunk_points, chunk_points)
+        lo, hi = view.amin(-1), view.amax(-1)
+    else:
+        lo = torch.stack([cm[:, :, s : s + chunk_points].amin(-1) for s in starts], -1)
+        hi = torch.stack([cm[:, :, s : s + chunk_points].amax(-1) for s in starts], -1)
+    lo = torch.nextafter(lo.float(), torch.tensor(-np.inf, dtype=torch.float32))
+    hi = torch.nextafter(hi.float(), torch.tensor(np.inf, dtype=torch.float32))
+    weight = torch.tensor(np.diff(np.r_[starts, n]) / n, dtype=torch.float32)
+    return lo, hi, weight
+
+
+def merge_chunk_boxes(
+    lo: torch.Tensor, hi: torch.Tensor, weight: torch.Tensor, factor: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Boxes of ``factor`` consecutive chunks merged (the chunk count must be a multiple)."""
+    e, d, c = lo.shape
+    return (
+        lo.view(e, d, c // factor, factor).amin(-1),
+        hi.view(e, d, c // factor, factor).amax(-1),
+        weight.view(c // factor, factor).sum(-1),
+    )
+
+
+def chunk_lower_bound(
+    a_lo: torch.Tensor,
+    a_hi: torch.Tensor,
+    a_w: torch.Tensor,
+    b_lo: torch.Tensor,
+    b_hi: torch.Tensor,
+    b_w: torch.Tensor,
+) -> torch.Tensor:
+    """Lower bound of the Chamfer distance of K pairs from the boxes of their point chunks.
+
+    A point in chunk box ``A_i`` is at least ``min_j dist(A_i, B_j)`` from every point of
+    ``b`` (each lies in one of the ``B_j``), so the chunk-weighted mean of these box gaps
+    bounds ``mean_p min_g |p - g|`` from below, and symmetrically.
+
+    Args:
+        a_lo, a_hi: (K, D, Ca) chunk boxes of the first element of each pair; a_w: (Ca,)
+            chunk weights (:func:`chunk_boxes`); b_lo, b_hi, b_w: the same for the second.
+
+    Returns:
+        (K,) bound, <= the Chamfer distance of each pair up to a relative rounding error
+        of a few float32 ulps.
+    """
+    sq = None
+    for d in range(a_lo.shape[1]):
+        gap = torch.maximum(a_lo[:, d, :, None] - b_hi[:, d, None, :], b_lo[:, d, None, :] - a_hi[:, d, :, None])
+        gap.clamp_min_(0.0).square_()
+        sq = gap if sq is None else sq.add_(gap)
+    return (sq.amin(2).sqrt_() @ a_w + sq.amin(1).sqrt_() @ b_w) / 2
+
+
+def _float32_features(c: torch.Tensor, side: str) -> tuple[torch.Tensor, NDArrayFloat]:
+    """Product features of centred, float32-rounded points (see :func:`chamfer_batch_bounded`).
+
+    Args:
+        c: (E, D, N) float64 points, coordinate-major, centred at the common origin of
+            both sides.
+        side: ``"a"`` (rows ``p, |p|^2, 1``) or ``"b"`` (rows ``-2 g, 1, |g|^2``).
+
+    Returns:
+        ``(features (E, D + 2, N) float32, radius (E,) float64)``: for an ``a`` and a
+        ``b`` element, ``features_a^T features_b`` is their (N, M) squared-distance matrix;
+        ``radius`` bounds each element's largest distance from the origin (from the
+        float32 norms, enlarged far beyond their rounding).
+    """
+    e, dim, n = c.shape
+    out = torch.empty(e, dim + 2, n)
+    pts = out[:, :dim]
+    pts.copy_(c)
+    sq = out[:, dim + 1] if side == "b" else out[:, dim]
+    torch.mul(pts[:, 0], pts[:, 0], out=sq)
+    for d in range(1, dim):
+        sq.addcmul_(pts[:, d], pts[:, d])
+    out[:, dim if side == "b" else dim + 1] = 1.0
+    radius = sq.amax(-1).double().sqrt().numpy() * (1 + 2.0**-20) if n else np.zeros(e)
+    if side == "b":
+        pts.mul_(-2.0)
+    return out, radius
+
+
+def _interval(m: NDArrayFloat, e: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    """Mean distance from (K, N) float32 squared minima with error ``e`` (K,): value, lower, upper."""
+    m = m.astype(np.float64)
+    e = e[:, None]
+    value = np.sqrt(np.maximum(m, 0.0)).mean(1)
+    lower = np.sqrt(np.maximum(m - e, 0.0)).mean(1)
+    upper = np.sqrt(np.maximum(m + e, 0.0)).mean(1)
+    return value, lower, upper
+
+
 def pair_chamfer(
     pred_pts: NDArrayFloat,
     gt_pts: NDArrayFloat,
@@ -182,9 +276,15 @@ def pair_chamfer(
     gj: NDArrayInt,
     max_dist: float,
     thresholds: tuple[float, ...] = (),
-    chunk: int = 128,
+    chunk: int = PAIRS_PER_PRODUCT,
 ) -> tuple[NDArrayInt, NDArrayInt, NDArrayFloat]:
     """Chamfer distances of candidate pairs, dropping pairs that cannot be within ``max_dist``.
+
+    Pruning, cheapest first: bounding-box gap, then the chunk-box lower bound
+    (:func:`chunk_lower_bound`) with coarse and then fine chunks. The survivors get the
+    float32 product of :func:`chamfer_batch_bounded` (coordinates centred at the middle of
+    all given points, features computed once per element), and the pairs whose interval
+    leaves a decision open are recomputed from explicit differences in float64.
 
     Args:
         pred_pts: (P, N, D) resampled predictions.
@@ -203,51 +303,87 @@ def pair_chamfer(
     gj = np.asarray(gj, dtype=np.int64)
     if len(pi) == 0:
         return pi, gj, np.zeros(0)
+    # Coordinate-major copies (free for the output of resample_ragged).
+    pred_cm = np.ascontiguousarray(np.asarray(pred_pts, dtype=np.float64).transpose(0, 2, 1))
+    gt_cm = np.ascontiguousarray(np.asarray(gt_pts, dtype=np.float64).transpose(0, 2, 1))
     limit = max_dist + PRUNE_MARGIN_M
-    pred_cm = np.ascontiguousarray(pred_pts.transpose(0, 2, 1))
-    gt_cm = np.ascontiguousarray(gt_pts.transpose(0, 2, 1))
-    p_lo, p_hi = pred_cm.min(-1), pred_cm.max(-1)
-    g_lo, g_hi = gt_cm.min(-1), gt_cm.max(-1)
+    bound_limit = max_dist * (1 + BOUND_RTOL) + PRUNE_MARGIN_M
+    p_lo, p_hi = pred_cm.min(2), pred_cm.max(2)
+    g_lo, g_hi = gt_cm.min(2), gt_cm.max(2)
     keep = box_gap(p_lo[pi], p_hi[pi], g_lo[gj], g_hi[gj]) <= limit
     pi, gj = pi[keep], gj[keep]
-    pred_t = torch.from_numpy(np.ascontiguousarray(pred_pts, dtype=np.float64))
-    gt_t = torch.from_numpy(np.ascontiguousarray(gt_pts, dtype=np.float64))
-    # Coordinate-major float32 copies for the point-to-box bound (rounding: LB_MARGIN_M).
-    pred_cm = torch.from_numpy(pred_cm.astype(np.float32))
-    gt_cm = torch.from_numpy(gt_cm.astype(np.float32))
-    plo_t, phi_t = torch.from_numpy(p_lo.astype(np.float32)), torch.from_numpy(p_hi.astype(np.float32))
-    glo_t, ghi_t = torch.from_numpy(g_lo.astype(np.float32)), torch.from_numpy(g_hi.astype(np.float32))
-    n = len(pi)
-    out_cd = np.full(n, np.inf)
-    out_lo = np.full(n, np.inf)
-    out_hi = np.full(n, np.inf)
-    big = 8 * chunk
+    if len(pi) == 0:
+        return pi, gj, np.zeros(0)
+    centre = (np.minimum(p_lo.min(0), g_lo.min(0)) + np.maximum(p_hi.max(0), g_hi.max(0))) / 2
+    pred_c = torch.from_numpy(pred_cm - centre[None, :, None])
+    gt_c = torch.from_numpy(gt_cm - centre[None, :, None])
     with torch.no_grad():
-        for s in range(0, n, big):
-            ip = torch.from_numpy(pi[s : s + big])
-            ig = torch.from_numpy(gj[s : s + big])
-            lb = chamfer_lower_bound(pred_cm[ip], gt_cm[ig], plo_t[ip], phi_t[ip], glo_t[ig], ghi_t[ig])
-            live = torch.nonzero(lb <= limit + LB_MARGIN_M).flatten()
-            if len(live) == 0:
-                continue
-            ip, ig = ip[live], ig[live]
-            parts = [
-                chamfer_batch_bounded(pred_t[ip[c : c + chunk]], gt_t[ig[c : c + chunk]])
-                for c in range(0, len(ip), chunk)
-            ]
-            idx = s + live.numpy()
-            out_cd[idx] = torch.cat([p[0] for p in parts]).numpy()
-            out_lo[idx] = torch.cat([p[1] for p in parts]).numpy()
-            out_hi[idx] = torch.cat([p[2] for p in parts]).numpy()
-        recheck = _undecided(pi, out_lo, out_hi, tuple(thresholds) + (limit,), limit)
-        if recheck.any():
-            where = np.flatnonzero(recheck)
+        fine = min(CHUNK_POINTS)
+        fine_p, fine_g = chunk_boxes(pred_c, fine), chunk_boxes(gt_c, fine)
+        for chunk_points in CHUNK_POINTS:
+            if len(pi) == 0:
+                break
+            factor = chunk_points // fine
+            mergeable = chunk_points % fine == 0 and all(f[0].shape[2] % factor == 0 for f in (fine_p, fine_g))
+            if mergeable:
+                plo, phi, pw = merge_chunk_boxes(*fine_p, factor)
+                glo, ghi, gw = merge_chunk_boxes(*fine_g, factor)
+            else:
+                plo, phi, pw = chunk_boxes(pred_c, chunk_points)
+                glo, ghi, gw = chunk_boxes(gt_c, chunk_points)
+            lb = torch.cat(
+                [
+                    chunk_lower_bound(plo[a], phi[a], pw, glo[b], ghi[b], gw)
+                    for a, b in _batches(torch.from_numpy(pi), torch.from_numpy(gj), BOUND_PAIRS_PER_BATCH)
+                ]
+            ).numpy()
+            keep = lb <= bound_limit
+            pi, gj = pi[keep], gj[keep]
+        n = len(pi)
+        if n == 0:
+            return pi, gj, np.zeros(0)
+        fa, p_rad = _float32_features(pred_c, "a")
+        fb, g_rad = _float32_features(gt_c, "b")
+        n_pts, m_pts = pred_cm.shape[2], gt_cm.shape[2]
+        row_min = torch.empty(n, n_pts)
+        col_min = torch.empty(n, m_pts)
+        ip_all, ig_all = torch.from_numpy(pi), torch.from_numpy(gj)
+        a_buf = torch.empty(chunk, fa.shape[1], n_pts)
+        b_buf = torch.empty(chunk, fb.shape[1], m_pts)
+        d2 = torch.empty(chunk, n_pts, m_pts)
+        for s in range(0, n, chunk):
+            b = min(chunk, n - s)
+            torch.index_select(fa, 0, ip_all[s : s + b], out=a_buf[:b])
+            torch.index_select(fb, 0, ig_all[s : s + b], out=b_buf[:b])
+            torch.bmm(a_buf[:b].transpose(1, 2), b_buf[:b], out=d2[:b])
+            torch.amin(d2[:b], 2, out=row_min[s : s + b])
+            torch.amin(d2[:b], 1, out=col_min[s : s + b])
+    radius = p_rad[pi] + g_rad[gj]
+    e = GAMMA_D2 * radius * radius
+    row, row_lo, row_hi = _interval(row_min.numpy(), e)
+    col, col_lo, col_hi = _interval(col_min.numpy(), e)
+    slack = 2.0 * U32 * radius
+    out_cd = (row + col) / 2
+    out_lo = (row_lo + col_lo) / 2 - slack
+    out_hi = (row_hi + col_hi) / 2 + slack
+    recheck = _undecided(pi, out_lo, out_hi, tuple(thresholds) + (limit,), limit)
+    if recheck.any():
+        pred_t = torch.from_numpy(pred_cm).transpose(1, 2)
+        gt_t = torch.from_numpy(gt_cm).transpose(1, 2)
+        where = np.flatnonzero(recheck)
+        with torch.no_grad():
             for c in range(0, len(where), chunk):
                 sel = where[c : c + chunk]
                 ip, ig = torch.from_numpy(pi[sel]), torch.from_numpy(gj[sel])
                 out_cd[sel] = chamfer_batch_exact(pred_t[ip], gt_t[ig]).numpy()
     kept = out_cd <= limit
     return pi[kept], gj[kept], out_cd[kept]
+
+
+def _batches(pi: torch.Tensor, gj: torch.Tensor, size: int):
+    """``(pi, gj)`` in slices of ``size`` pairs."""
+    for s in range(0, len(pi), size):
+        yield pi[s : s + size], gj[s : s + size]
 
 
 def _undecided(

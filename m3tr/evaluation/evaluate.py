@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import torch
 from numpy.typing import NDArray
 
 from m3tr.constants import CLASSES
@@ -268,23 +270,26 @@ def _candidate_pairs(
 
 
 def _match_pairs(
-    gt: _Elements, pred: _Elements, pred_keep: NDArray[np.bool_], params: EvalParams
+    gt: _Elements, pred: _Elements, pred_keep: NDArray[np.bool_], params: EvalParams, threads: int = 1
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
     """Chamfer distances of every (prediction, ground truth) pair of the same sample and
-    class that may lie within the largest threshold, over all samples in chunks."""
+    class that may lie within the largest threshold, over all samples in chunks (on
+    ``threads`` threads, each running single-threaded torch operations; the result does
+    not depend on it)."""
     max_t = max(params.thresholds_m)
     num = params.num_sample_points
     n_samples = int(max(gt.sample.max(initial=-1), pred.sample.max(initial=-1)) + 1)
-    out_p, out_g, out_d = [], [], []
     gt_bounds = np.searchsorted(gt.sample, np.arange(n_samples + 1), side="left")
     pred_bounds = np.searchsorted(pred.sample, np.arange(n_samples + 1), side="left")
     n_classes = len(CLASSES)
-    for s0 in range(0, n_samples, SAMPLES_PER_CHUNK):
+
+    def chunk_pairs(s0: int):
+        torch.set_num_threads(1)  # this thread's intra-op pool: the batches are small
         s1 = min(s0 + SAMPLES_PER_CHUNK, n_samples)
         g0, g1 = gt_bounds[s0], gt_bounds[s1]
         p0, p1 = pred_bounds[s0], pred_bounds[s1]
         if g1 == g0 or p1 == p0:
-            continue
+            return None
         pi, gj = _candidate_pairs(
             pred.sample[p0:p1] * n_classes + pred.cls[p0:p1],
             gt.sample[g0:g1] * n_classes + gt.cls[g0:g1],
@@ -292,18 +297,28 @@ def _match_pairs(
         live = pred_keep[p0:p1][pi]
         pi, gj = pi[live], gj[live]
         if len(pi) == 0:
-            continue
+            return None
         pts, off = _slice(gt, g0, g1)
         gt_pts = resample_ragged(pts, off, gt.closed[g0:g1], num)
         pts, off = _slice(pred, p0, p1)
         pred_pts = resample_ragged(pts, off, pred.closed[p0:p1], num)
         pi, gj, cd = pair_chamfer(pred_pts, gt_pts, pi, gj, max_t, params.thresholds_m)
-        out_p.append(pi + p0)
-        out_g.append(gj + g0)
-        out_d.append(cd)
-    if not out_p:
+        return pi + p0, gj + g0, cd
+
+    starts = range(0, n_samples, SAMPLES_PER_CHUNK)
+    torch_threads = torch.get_num_threads()
+    try:
+        if threads > 1 and len(starts) > 1:
+            with ThreadPoolExecutor(min(threads, len(starts))) as pool:
+                parts = list(pool.map(chunk_pairs, starts))
+        else:
+            parts = [chunk_pairs(s0) for s0 in starts]
+    finally:
+        torch.set_num_threads(torch_threads)
+    parts = [p for p in parts if p is not None]
+    if not parts:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    return np.concatenate(out_p), np.concatenate(out_g), np.concatenate(out_d)
+    return tuple(np.concatenate(x) for x in zip(*parts))
 
 
 # --------------------------------------------------------------------------- AP
@@ -364,6 +379,7 @@ def evaluate_predictions(
     *,
     samples: list[str] | None = None,
     gt_in_prior: NDArray[np.bool_] | None = None,
+    threads: int | None = None,
 ) -> dict:
     """AP over all elements and, with ``gt_in_prior``, the completion AP (mAP^C).
 
@@ -377,6 +393,8 @@ def evaluate_predictions(
         gt_in_prior: (len(gt),) bool per ``gt`` row, True where the element is in the
             prior. Given, the result has a ``completion`` entry: ground truth = elements
             not in the prior, predictions = those with ``from_prior_query == False``.
+        threads: threads for the pair distances (default: ``torch.get_num_threads()``);
+            the result does not depend on it.
 
     Returns:
         ``{"params", "counts", "all": {"mAP", "AP", "AP_by_threshold", "counts"},
@@ -403,7 +421,7 @@ def evaluate_predictions(
     )
     pred_el, n_deg_pred = _prepare(pred, "prediction", sample_index, params.dims, is_pred=True)
     pred_keep = _cap_per_sample(pred_el, params.max_predictions_per_sample)
-    pairs = _match_pairs(gt_el, pred_el, pred_keep, params)
+    pairs = _match_pairs(gt_el, pred_el, pred_keep, params, threads or torch.get_num_threads())
     counts = {
         "samples": len(samples),
         "gt_rows": int(len(gt_sel)),
