@@ -300,7 +300,7 @@ def test_mlflow_parent_run_adopts_new_training_runs(study, tmp_path, monkeypatch
     report = write_report(results, cfg, paths)
     parents = publish_to_mlflow(results, report, paths)
     assert len(parents) == 1  # one parent per experiment the runs live in (m3tr/nuscenes)
-    client = mlflow.tracking.MlflowClient()
+    client = mlflow.tracking.MlflowClient(tracking_uri=tracking.tracking_uri())  # not a global URI another test set
     for name, run_id in runs.items():
         run = client.get_run(run_id)
         assert run.data.tags["mlflow.parentRunId"] in parents.values()
