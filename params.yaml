@@ -150,7 +150,7 @@ scenarios:
 model:
   bev_encoder: lidar_bev       # lidar_bev | camera_lss
   pc_range_m: [-30.0, -15.0, -5.0, 30.0, 15.0, 3.0]   # x_min, y_min, z_min, x_max, y_max, z_max (ego)
-  bev_size: [50, 100]          # H (along y), W (along x): 0.6 m cells
+  bev_size: [25, 50]           # H (along y), W (along x): 1.2 m cells (the best of the CPU budget trials)
   bev_levels: 1
   embed_dim: 64
   num_heads: 4
@@ -158,9 +158,9 @@ model:
   decoder_layers: 2
   deform_points: 4
   dropout: 0.0
-  num_queries: 40              # one-to-one queries (prior element j -> slot j)
+  num_queries: 30              # one-to-one queries (prior element j -> slot j)
   o2m_k: 2                     # one-to-many repetitions (o2m_k * num_queries queries)
-  num_points: 20
+  num_points: 10               # points per element (the paper profile uses 20)
   point_dims: 3                # 3 = x, y, z (AV2-style), 2 = x, y (nuScenes-style)
   point_encoder: C             # none | A | B | C
   o2m_prior: mmp               # smp | mmp
@@ -199,13 +199,13 @@ train:
   epochs: 3
   batch_size: 2                # per process
   grad_accum_steps: 1          # effective batch = batch_size x grad_accum_steps x processes
-  lr: 6.0e-4
+  lr: 2.0e-3                   # the paper's 6e-4 (profiles/paper.yaml) learns too slowly in the CPU budget
   weight_decay: 0.01
   backbone_lr_mult: 0.1        # parameters under backbone_prefixes (the camera ResNet)
   backbone_prefixes: [bev_encoder.backbone]
   warmup_steps: 20
   warmup_start_factor: 0.3333
-  min_lr_ratio: 0.001
+  min_lr_ratio: 0.1
   grad_clip_norm: 35.0
   amp: true                    # float16 autocast on CUDA only
   seed: 0

@@ -8,6 +8,7 @@ model:
   decoder_layers: 6
   num_queries: 70
   o2m_k: 5                     # 350 one-to-many queries
+  num_points: 20
   deform_points: 4
   dropout: 0.1
   camera:
@@ -23,3 +24,5 @@ train:                         # the paper's schedule: 24 epochs on AV2 over the
   max_steps_per_epoch: null
   val_max_samples: null
   warmup_steps: 500
+  lr: 6.0e-4
+  min_lr_ratio: 0.001
