@@ -12,10 +12,12 @@ pair, Python loops) runs on the first ``--ref-samples`` samples; its time is ext
 per sample to the full workload (it is linear in the number of samples), which the output
 says. Both implementations are run on that subset and must give identical results.
 
-    python benchmarks/bench_eval.py [--samples 6000] [--ref-samples 150] [--threads 1|2]
+    python benchmarks/bench_eval.py [--samples 6000] [--ref-samples 150] [--threads 1,2]
 
-``--threads 2`` runs our pair distances on two threads (each with single-threaded torch
-operations); the reference always runs on one.
+Ours runs once per entry of ``--threads`` (2: the pair distances on two threads, each
+with single-threaded torch operations); the reference always runs on one. The one-time
+compilation of the numba kernels (or loading them from the on-disk cache) is timed
+separately on a few samples before the measured runs and reported, not hidden.
 """
 
 from __future__ import annotations
@@ -162,12 +164,12 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=6000)
     parser.add_argument("--ref-samples", type=int, default=150, help="samples the reference runs on")
     parser.add_argument(
-        "--threads", type=int, default=1,
-        help="threads of our evaluation (torch.set_num_threads; the reference is single-threaded)",
+        "--threads", default="1,2",
+        help="comma-separated thread counts of our evaluation (the reference is single-threaded)",
     )
     parser.add_argument("--dims", type=int, default=3, choices=(2, 3))
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    thread_counts = [int(t) for t in str(args.threads).split(",") if t.strip()]
     t0 = time.perf_counter()
     gt, pred, in_prior = make_workload(args.samples)
     print(f"workload: {args.samples} samples, {len(gt)} GT, {len(pred)} predictions "
@@ -175,20 +177,29 @@ def main() -> int:
           f"built in {time.perf_counter() - t0:.1f} s")
     params = EvalParams(dims=args.dims)
 
-    t0 = time.perf_counter()
-    full = evaluate_predictions(gt, pred, params, gt_in_prior=in_prior)
-    t_fast = time.perf_counter() - t0
-    print(f"ours, all {args.samples} samples (AP + mAP^C): {t_fast:.2f} s   "
-          f"mAP {100 * full['all']['mAP']:.1f}  mAP^C {100 * full['completion']['mAP']:.1f}")
-
     n_ref = min(args.ref_samples, args.samples)
     ids = {f"sample_{i:05d}" for i in range(n_ref)}
     gt_mask = np.array([s in ids for s in gt.column("sample_id").to_pylist()])
     pred_mask = np.array([s in ids for s in pred.column("sample_id").to_pylist()])
     gt_sub, pred_sub = gt.filter(pa.array(gt_mask)), pred.filter(pa.array(pred_mask))
     prior_sub = in_prior[gt_mask]
+
     t0 = time.perf_counter()
-    fast_sub = evaluate_predictions(gt_sub, pred_sub, params, gt_in_prior=prior_sub)
+    evaluate_predictions(gt_sub.slice(0, 50), pred_sub.slice(0, 200), params, threads=1)
+    print(f"one-time kernel compilation / cache load (not in the timings below): {time.perf_counter() - t0:.2f} s")
+
+    t_fast = {}
+    for threads in thread_counts:
+        torch.set_num_threads(threads)
+        t0 = time.perf_counter()
+        full = evaluate_predictions(gt, pred, params, gt_in_prior=in_prior, threads=threads)
+        t_fast[threads] = time.perf_counter() - t0
+        print(f"ours, {threads} thread(s), all {args.samples} samples (AP + mAP^C): {t_fast[threads]:.2f} s   "
+              f"mAP {100 * full['all']['mAP']:.1f}  mAP^C {100 * full['completion']['mAP']:.1f}")
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    fast_sub = evaluate_predictions(gt_sub, pred_sub, params, gt_in_prior=prior_sub, threads=1)
     t_fast_sub = time.perf_counter() - t0
     gt_rows, pred_rows = gt_sub.to_pylist(), pred_sub.to_pylist()
     t0 = time.perf_counter()
@@ -197,11 +208,16 @@ def main() -> int:
     t_ref_sub = time.perf_counter() - t0
     diff = max(_compare(fast_sub["all"], ref_all), _compare(fast_sub["completion"], ref_c))
     t_ref = t_ref_sub * args.samples / n_ref
-    print(f"reference on {n_ref} samples: {t_ref_sub:.2f} s (ours on the same subset: {t_fast_sub:.2f} s)")
+    print(f"reference on {n_ref} samples: {t_ref_sub:.2f} s (ours, 1 thread, on the same subset: {t_fast_sub:.2f} s)")
     print(f"reference extrapolated per sample to {args.samples} samples: {t_ref:.1f} s")
     status = "identical (max |AP diff| %.1e, equal TP counts)" % diff if diff <= 1e-9 else f"DIFFERENT ({diff})"
     print(f"results on the subset: {status}")
-    print(f"speed-up: {t_ref / t_fast:.1f}x  ({args.threads} threads; ours {t_fast:.2f} s vs reference {t_ref:.1f} s)")
+    print()
+    print("| run | seconds | speed-up vs reference |")
+    print("|---|---|---|")
+    print(f"| reference (1 thread, extrapolated) | {t_ref:.1f} | 1.0x |")
+    for threads, t in t_fast.items():
+        print(f"| ours, {threads} thread(s) | {t:.2f} | {t_ref / t:.1f}x |")
     return 0 if diff <= 1e-9 else 1
 
 

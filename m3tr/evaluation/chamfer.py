@@ -18,6 +18,9 @@ the float64 recheck.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -259,14 +262,38 @@ def _float32_features(c: torch.Tensor, side: str) -> tuple[torch.Tensor, NDArray
     return out, radius
 
 
-def _interval(m: NDArrayFloat, e: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
-    """Mean distance from (K, N) float32 squared minima with error ``e`` (K,): value, lower, upper."""
-    m = m.astype(np.float64)
-    e = e[:, None]
-    value = np.sqrt(np.maximum(m, 0.0)).mean(1)
-    lower = np.sqrt(np.maximum(m - e, 0.0)).mean(1)
-    upper = np.sqrt(np.maximum(m + e, 0.0)).mean(1)
-    return value, lower, upper
+@numba.njit(nogil=True, cache=True)
+def _interval_kernel(row_min, col_min, e, slack):  # pragma: no cover - compiled
+    """Chamfer value and rigorous interval of K pairs from their float32 squared minima.
+
+    ``row_min`` (K, N) and ``col_min`` (K, M) hold each pair's row/column minima of the
+    float32 squared distances, every one within ``e[k]`` of the exact value; ``slack[k]``
+    bounds the effect of rounding the points to float32. Returns ``(cd, lo, hi)``.
+    """
+    k_pairs, n = row_min.shape
+    m = col_min.shape[1]
+    cd = np.empty(k_pairs)
+    lo = np.empty(k_pairs)
+    hi = np.empty(k_pairs)
+    for k in range(k_pairs):
+        err = e[k]
+        terms = np.zeros(3)
+        for src, count in ((row_min, n), (col_min, m)):
+            value = 0.0
+            lower = 0.0
+            upper = 0.0
+            for i in range(count):
+                x = np.float64(src[k, i])
+                value += math.sqrt(max(x, 0.0))
+                lower += math.sqrt(max(x - err, 0.0))
+                upper += math.sqrt(max(x + err, 0.0))
+            terms[0] += value / count
+            terms[1] += lower / count
+            terms[2] += upper / count
+        cd[k] = terms[0] / 2
+        lo[k] = terms[1] / 2 - slack[k]
+        hi[k] = terms[2] / 2 + slack[k]
+    return cd, lo, hi
 
 
 def pair_chamfer(
@@ -359,13 +386,9 @@ def pair_chamfer(
             torch.amin(d2[:b], 2, out=row_min[s : s + b])
             torch.amin(d2[:b], 1, out=col_min[s : s + b])
     radius = p_rad[pi] + g_rad[gj]
-    e = GAMMA_D2 * radius * radius
-    row, row_lo, row_hi = _interval(row_min.numpy(), e)
-    col, col_lo, col_hi = _interval(col_min.numpy(), e)
-    slack = 2.0 * U32 * radius
-    out_cd = (row + col) / 2
-    out_lo = (row_lo + col_lo) / 2 - slack
-    out_hi = (row_hi + col_hi) / 2 + slack
+    out_cd, out_lo, out_hi = _interval_kernel(
+        row_min.numpy(), col_min.numpy(), GAMMA_D2 * radius * radius, 2.0 * U32 * radius
+    )
     recheck = _undecided(pi, out_lo, out_hi, tuple(thresholds) + (limit,), limit)
     if recheck.any():
         pred_t = torch.from_numpy(pred_cm).transpose(1, 2)

@@ -1,4 +1,4 @@
-"""Batched arc-length resampling of ragged element sets (no Python loop over elements or points).
+"""Arc-length resampling of ragged element sets, one compiled pass over all elements.
 
 The result equals :func:`m3tr.geometry.resample_polyline` applied to each element (to
 floating-point rounding): arc length is measured in all ``D`` given dimensions, an open
@@ -8,10 +8,16 @@ edge included and the first point not repeated; a repeated closing vertex in the
 (``allclose(first, last)``) is ignored. MapTR measures arc length with Shapely, i.e. in the
 xy plane only; for 3D data we follow ``resample_polyline`` (full 3D arc length) so that the
 evaluation samples elements exactly as the training targets do.
+
+The kernel is compiled by numba on first use and cached on disk (``__pycache__``); it
+holds no Python lock, so the evaluation's worker threads resample in parallel.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -19,9 +25,63 @@ NDArrayFloat = NDArray[np.floating]
 NDArrayInt = NDArray[np.integer]
 
 
-def _allclose_rows(a: NDArrayFloat, b: NDArrayFloat) -> NDArray[np.bool_]:
-    """Row-wise ``np.allclose(a[i], b[i])`` with numpy's default tolerances."""
-    return np.all(np.abs(a - b) <= 1e-8 + 1e-5 * np.abs(b), axis=1)
+@numba.njit(nogil=True, cache=True)
+def _resample_kernel(pts, offsets, closed, num, out):  # pragma: no cover - compiled
+    """Fill ``out`` (E, D, num) with the resampled elements; see :func:`resample_ragged`."""
+    dim = pts.shape[1]
+    n_elem = len(offsets) - 1
+    max_vertices = 1
+    for e in range(n_elem):
+        max_vertices = max(max_vertices, offsets[e + 1] - offsets[e] + 1)
+    verts = np.empty((max_vertices, dim))
+    cum = np.empty(max_vertices)
+    for e in range(n_elem):
+        start = offsets[e]
+        count = offsets[e + 1] - start
+        kept = count
+        if closed[e] and count > 1:
+            repeated = True
+            for d in range(dim):
+                a = pts[start, d]
+                b = pts[start + count - 1, d]
+                if not abs(a - b) <= 1e-8 + 1e-5 * abs(b):  # np.allclose's default tolerances
+                    repeated = False
+            if repeated:
+                kept = count - 1
+        n_vert = kept + 1 if closed[e] else kept
+        for v in range(kept):
+            for d in range(dim):
+                verts[v, d] = pts[start + v, d]
+        if closed[e]:
+            for d in range(dim):
+                verts[kept, d] = pts[start, d]
+        cum[0] = 0.0
+        for v in range(1, n_vert):
+            sq = 0.0
+            for d in range(dim):
+                delta = verts[v, d] - verts[v - 1, d]
+                sq += delta * delta
+            cum[v] = cum[v - 1] + math.sqrt(sq)
+        total = cum[n_vert - 1]
+        step = total / num if closed[e] else total / (num - 1)
+        seg = 0
+        for t in range(num):
+            target = t * step
+            if not closed[e] and t == num - 1:
+                target = total
+            if n_vert == 1:
+                for d in range(dim):
+                    out[e, d, t] = verts[0, d]
+                continue
+            # last vertex at or before the target, among the segment starts
+            while seg < n_vert - 2 and cum[seg + 1] <= target:
+                seg += 1
+            length = cum[seg + 1] - cum[seg]
+            frac = 0.0
+            if length > 0:
+                frac = min(max((target - cum[seg]) / length, 0.0), 1.0)
+            for d in range(dim):
+                out[e, d, t] = verts[seg, d] + frac * (verts[seg + 1, d] - verts[seg, d])
 
 
 def resample_ragged(
@@ -45,91 +105,20 @@ def resample_ragged(
         (E, num, D) float64 array, a view of a contiguous (E, D, num) array (or that array
         with ``coordinate_major``). A zero-length element gives ``num`` copies of its point.
     """
-    pts = np.asarray(points, dtype=np.float64)
-    offsets = np.asarray(offsets, dtype=np.int64)
-    closed = np.asarray(closed, dtype=bool)
-    n_elem = len(offsets) - 1
-    dim = pts.shape[1] if pts.ndim == 2 else 0
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    closed = np.ascontiguousarray(closed, dtype=np.bool_)
     if num < 2:
         raise ValueError(f"num must be >= 2, got {num}")
-    if n_elem == 0:
-        out = np.zeros((0, dim, num))
-        return out if coordinate_major else out.transpose(0, 2, 1)
-    counts = np.diff(offsets)
-    if np.any(counts < 1):
-        raise ValueError("every element needs at least one vertex")
-    starts = offsets[:-1]
-    ends = offsets[1:] - 1
-    # Closed polygons: drop a repeated closing vertex, then append the first vertex.
-    drop_last = closed & (counts > 1) & _allclose_rows(pts[starts], pts[ends])
-    kept = counts - drop_last
-    new_counts = kept + closed
-    new_offsets = np.concatenate([[0], np.cumsum(new_counts)])
-    total_pts = int(new_offsets[-1])
-    elem_of = np.repeat(np.arange(n_elem), new_counts)
-    local = np.arange(total_pts) - new_offsets[:-1][elem_of]
-    src = starts[elem_of] + local
-    closing_slot = closed[elem_of] & (local == kept[elem_of])
-    src[closing_slot] = starts[elem_of][closing_slot]
-    verts = pts[src]
-
-    # Cumulative arc length per element.
-    seg = np.zeros(total_pts)
-    step_sq = np.zeros(total_pts - 1)
-    for d in range(dim):
-        delta = np.diff(verts[:, d])
-        step_sq += delta * delta
-    seg[1:] = np.sqrt(step_sq)
-    seg[new_offsets[:-1]] = 0.0
-    cum_global = np.cumsum(seg)
-    cum = cum_global - cum_global[new_offsets[:-1]][elem_of]
-    total_len = cum[new_offsets[1:] - 1]
-
-    # Target arc lengths, as resample_polyline computes them.
-    idx = np.arange(num, dtype=np.float64)
-    step = np.where(closed, total_len / num, total_len / (num - 1))
-    targets = idx[None, :] * step[:, None]
-    open_rows = ~closed
-    targets[open_rows, -1] = total_len[open_rows]
-
-    # Segment of every target without a search: count, per element, the vertices whose
-    # arc length is <= each target (a_v = number of targets before vertex v).
-    step_v = step[elem_of]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a = np.where(step_v > 0, np.ceil(cum / np.where(step_v > 0, step_v, 1.0)), 0.0)
-    a = np.clip(a, 0, num).astype(np.int64)
-    flat_t = targets.ravel()
-    base = elem_of * num
-    a -= (a > 0) & (flat_t[base + np.maximum(a - 1, 0)] >= cum)  # exact against the targets
-    a += (a < num) & (flat_t[base + np.minimum(a, num - 1)] < cum)
-    hist = np.bincount(elem_of * (num + 1) + a, minlength=n_elem * (num + 1)).reshape(n_elem, num + 1)
-    first = new_offsets[:-1][:, None]
-    last_seg = np.maximum(new_offsets[1:] - 2, new_offsets[:-1])[:, None]
-    seg_idx = np.cumsum(hist[:, :num], axis=1)
-    seg_idx += first - 1
-    np.minimum(seg_idx, last_seg, out=seg_idx)
-    np.maximum(seg_idx, first, out=seg_idx)
-    # Per-vertex segment (vertex v to v + 1) length and coordinate step; 0 at an element's
-    # last vertex, which only a single-vertex element uses as its segment.
-    is_last = np.zeros(total_pts, dtype=bool)
-    is_last[new_offsets[1:] - 1] = True
-    seg_len = np.zeros(total_pts)
-    seg_len[:-1] = np.diff(cum)
-    seg_len[is_last] = 0.0
-    positive = seg_len > 0
-    safe_len = np.where(positive, seg_len, 1.0)
-    frac = targets
-    frac -= cum.take(seg_idx)
-    frac /= safe_len.take(seg_idx)
-    frac *= positive.take(seg_idx)
-    np.clip(frac, 0.0, 1.0, out=frac)
+    n_elem = len(offsets) - 1
+    dim = pts.shape[1] if pts.ndim == 2 else 0
+    if len(closed) != n_elem:
+        raise ValueError(f"closed has {len(closed)} values for {n_elem} elements")
     out = np.empty((n_elem, dim, num))
-    for d in range(dim):
-        coord = np.ascontiguousarray(verts[:, d])
-        delta = np.zeros(total_pts)
-        delta[:-1] = np.diff(coord)
-        delta[is_last] = 0.0
-        step_d = delta.take(seg_idx)
-        step_d *= frac
-        np.add(coord.take(seg_idx), step_d, out=out[:, d, :])
+    if n_elem:
+        if np.any(np.diff(offsets) < 1):
+            raise ValueError("every element needs at least one vertex")
+        if offsets[0] < 0 or offsets[-1] > len(pts):
+            raise ValueError(f"offsets reach outside the {len(pts)} points")
+        _resample_kernel(pts, offsets, closed, int(num), out)
     return out if coordinate_major else out.transpose(0, 2, 1)
