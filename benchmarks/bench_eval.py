@@ -17,7 +17,9 @@ says. Both implementations are run on that subset and must give identical result
 Ours runs once per entry of ``--threads`` (2: the pair distances on two threads, each
 with single-threaded torch operations); the reference always runs on one. The one-time
 compilation of the numba kernels (or loading them from the on-disk cache) is timed
-separately on a few samples before the measured runs and reported, not hidden.
+separately on a few samples before the measured runs and reported, not hidden. Each
+timing is the fastest of ``--repeats`` runs (the machine's noise otherwise moves the
+reference by up to 2x between runs).
 """
 
 from __future__ import annotations
@@ -168,6 +170,7 @@ def main() -> int:
         help="comma-separated thread counts of our evaluation (the reference is single-threaded)",
     )
     parser.add_argument("--dims", type=int, default=3, choices=(2, 3))
+    parser.add_argument("--repeats", type=int, default=2, help="timed runs of each; the fastest counts")
     args = parser.parse_args()
     thread_counts = [int(t) for t in str(args.threads).split(",") if t.strip()]
     t0 = time.perf_counter()
@@ -191,10 +194,14 @@ def main() -> int:
     t_fast = {}
     for threads in thread_counts:
         torch.set_num_threads(threads)
-        t0 = time.perf_counter()
-        full = evaluate_predictions(gt, pred, params, gt_in_prior=in_prior, threads=threads)
-        t_fast[threads] = time.perf_counter() - t0
-        print(f"ours, {threads} thread(s), all {args.samples} samples (AP + mAP^C): {t_fast[threads]:.2f} s   "
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            full = evaluate_predictions(gt, pred, params, gt_in_prior=in_prior, threads=threads)
+            times.append(time.perf_counter() - t0)
+        t_fast[threads] = min(times)
+        print(f"ours, {threads} thread(s), all {args.samples} samples (AP + mAP^C): {t_fast[threads]:.2f} s "
+              f"(fastest of {', '.join(f'{t:.2f}' for t in times)})   "
               f"mAP {100 * full['all']['mAP']:.1f}  mAP^C {100 * full['completion']['mAP']:.1f}")
 
     torch.set_num_threads(1)
@@ -202,13 +209,17 @@ def main() -> int:
     fast_sub = evaluate_predictions(gt_sub, pred_sub, params, gt_in_prior=prior_sub, threads=1)
     t_fast_sub = time.perf_counter() - t0
     gt_rows, pred_rows = gt_sub.to_pylist(), pred_sub.to_pylist()
-    t0 = time.perf_counter()
-    ref_all = evaluate_reference(gt_rows, pred_rows, dims=args.dims)
-    ref_c = evaluate_reference(gt_rows, pred_rows, dims=args.dims, gt_in_prior=prior_sub.tolist(), completion=True)
-    t_ref_sub = time.perf_counter() - t0
+    ref_times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        ref_all = evaluate_reference(gt_rows, pred_rows, dims=args.dims)
+        ref_c = evaluate_reference(gt_rows, pred_rows, dims=args.dims, gt_in_prior=prior_sub.tolist(), completion=True)
+        ref_times.append(time.perf_counter() - t0)
+    t_ref_sub = min(ref_times)
     diff = max(_compare(fast_sub["all"], ref_all), _compare(fast_sub["completion"], ref_c))
     t_ref = t_ref_sub * args.samples / n_ref
-    print(f"reference on {n_ref} samples: {t_ref_sub:.2f} s (ours, 1 thread, on the same subset: {t_fast_sub:.2f} s)")
+    print(f"reference on {n_ref} samples: {t_ref_sub:.2f} s, fastest of {', '.join(f'{t:.2f}' for t in ref_times)} "
+          f"(ours, 1 thread, on the same subset: {t_fast_sub:.2f} s)")
     print(f"reference extrapolated per sample to {args.samples} samples: {t_ref:.1f} s")
     status = "identical (max |AP diff| %.1e, equal TP counts)" % diff if diff <= 1e-9 else f"DIFFERENT ({diff})"
     print(f"results on the subset: {status}")

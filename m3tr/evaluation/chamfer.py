@@ -35,8 +35,6 @@ PRUNE_MARGIN_M = 1e-9
 BOUND_RTOL = 1e-5
 #: Points per chunk box of the successive chunk-box lower bounds (coarse first).
 CHUNK_POINTS = (20, 10)
-#: Pairs per step of the lower bounds (bounds memory).
-BOUND_PAIRS_PER_BATCH = 16384
 #: Pairs per batched float32 product (keeps the (B, N, M) product in cache).
 PAIRS_PER_PRODUCT = 32
 #: Unit roundoff of float32.
@@ -203,34 +201,56 @@ def merge_chunk_boxes(
     )
 
 
-def chunk_lower_bound(
-    a_lo: torch.Tensor,
-    a_hi: torch.Tensor,
-    a_w: torch.Tensor,
-    b_lo: torch.Tensor,
-    b_hi: torch.Tensor,
-    b_w: torch.Tensor,
-) -> torch.Tensor:
-    """Lower bound of the Chamfer distance of K pairs from the boxes of their point chunks.
+@numba.njit(nogil=True, cache=True)
+def chunk_bound_keep(a_lo, a_hi, a_w, b_lo, b_hi, b_w, pi, gj, limit):  # pragma: no cover - compiled
+    """Pairs whose chunk-box lower bound of the Chamfer distance is within ``limit``.
 
     A point in chunk box ``A_i`` is at least ``min_j dist(A_i, B_j)`` from every point of
     ``b`` (each lies in one of the ``B_j``), so the chunk-weighted mean of these box gaps
-    bounds ``mean_p min_g |p - g|`` from below, and symmetrically.
+    bounds ``mean_p min_g |p - g|`` from below, and symmetrically. The float32 corners are
+    widened to float64 before subtracting (their differences are exact there), so the
+    bound is rigorous up to the float64 rounding of a few sums.
 
     Args:
-        a_lo, a_hi: (K, D, Ca) chunk boxes of the first element of each pair; a_w: (Ca,)
-            chunk weights (:func:`chunk_boxes`); b_lo, b_hi, b_w: the same for the second.
+        a_lo, a_hi: (P, D, Ca) float32 chunk boxes of the predictions; a_w: (Ca,) chunk
+            weights (:func:`chunk_boxes`); b_lo, b_hi, b_w: the same for the ground truth.
+        pi, gj: (K,) prediction and ground-truth index of each pair.
+        limit: the largest distance that matters.
 
     Returns:
-        (K,) bound, <= the Chamfer distance of each pair up to a relative rounding error
-        of a few float32 ulps.
+        (K,) bool, True where the bound does not exceed ``limit``.
     """
-    sq = None
-    for d in range(a_lo.shape[1]):
-        gap = torch.maximum(a_lo[:, d, :, None] - b_hi[:, d, None, :], b_lo[:, d, None, :] - a_hi[:, d, :, None])
-        gap.clamp_min_(0.0).square_()
-        sq = gap if sq is None else sq.add_(gap)
-    return (sq.amin(2).sqrt_() @ a_w + sq.amin(1).sqrt_() @ b_w) / 2
+    n_pairs = len(pi)
+    dim = a_lo.shape[1]
+    ca = a_lo.shape[2]
+    cb = b_lo.shape[2]
+    keep = np.empty(n_pairs, dtype=np.bool_)
+    col_best = np.empty(cb)
+    for k in range(n_pairs):
+        p = pi[k]
+        g = gj[k]
+        for jb in range(cb):
+            col_best[jb] = np.inf
+        row = 0.0
+        for ia in range(ca):
+            best = np.inf
+            for jb in range(cb):
+                sq = 0.0
+                for d in range(dim):
+                    gap = max(
+                        np.float64(a_lo[p, d, ia]) - np.float64(b_hi[g, d, jb]),
+                        np.float64(b_lo[g, d, jb]) - np.float64(a_hi[p, d, ia]),
+                        0.0,
+                    )
+                    sq += gap * gap
+                best = min(best, sq)
+                col_best[jb] = min(col_best[jb], sq)
+            row += a_w[ia] * math.sqrt(best)
+        col = 0.0
+        for jb in range(cb):
+            col += b_w[jb] * math.sqrt(col_best[jb])
+        keep[k] = (row + col) / 2 <= limit
+    return keep
 
 
 def _float32_features(c: torch.Tensor, side: str) -> tuple[torch.Tensor, NDArrayFloat]:
@@ -308,7 +328,7 @@ def pair_chamfer(
     """Chamfer distances of candidate pairs, dropping pairs that cannot be within ``max_dist``.
 
     Pruning, cheapest first: bounding-box gap, then the chunk-box lower bound
-    (:func:`chunk_lower_bound`) with coarse and then fine chunks. The survivors get the
+    (:func:`chunk_bound_keep`) with coarse and then fine chunks. The survivors get the
     float32 product of :func:`chamfer_batch_bounded` (coordinates centred at the middle of
     all given points, features computed once per element), and the pairs whose interval
     leaves a decision open are recomputed from explicit differences in float64.
@@ -358,13 +378,11 @@ def pair_chamfer(
             else:
                 plo, phi, pw = chunk_boxes(pred_c, chunk_points)
                 glo, ghi, gw = chunk_boxes(gt_c, chunk_points)
-            lb = torch.cat(
-                [
-                    chunk_lower_bound(plo[a], phi[a], pw, glo[b], ghi[b], gw)
-                    for a, b in _batches(torch.from_numpy(pi), torch.from_numpy(gj), BOUND_PAIRS_PER_BATCH)
-                ]
-            ).numpy()
-            keep = lb <= bound_limit
+            keep = chunk_bound_keep(
+                plo.numpy(), phi.numpy(), pw.numpy().astype(np.float64),
+                glo.numpy(), ghi.numpy(), gw.numpy().astype(np.float64),
+                pi, gj, bound_limit,
+            )
             pi, gj = pi[keep], gj[keep]
         n = len(pi)
         if n == 0:
@@ -401,12 +419,6 @@ def pair_chamfer(
                 out_cd[sel] = chamfer_batch_exact(pred_t[ip], gt_t[ig]).numpy()
     kept = out_cd <= limit
     return pi[kept], gj[kept], out_cd[kept]
-
-
-def _batches(pi: torch.Tensor, gj: torch.Tensor, size: int):
-    """``(pi, gj)`` in slices of ``size`` pairs."""
-    for s in range(0, len(pi), size):
-        yield pi[s : s + size], gj[s : s + size]
 
 
 def _undecided(
