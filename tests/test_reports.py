@@ -328,16 +328,26 @@ def test_check_rejects_predicting_one_split_and_evaluating_another(study):
         check_study(params)
 
 
+def _set_mAP_C(paths, names, value) -> None:
+    """Overwrite every scenario's mAP^C in the metrics files of ``names`` (value: name -> float)."""
+    for name in names:
+        path = paths.metrics / f"{name}.json"
+        metrics = json.loads(path.read_text())
+        for entry in metrics["scenarios"].values():
+            entry["mAP_C"] = value(name)
+        path.write_text(json.dumps(metrics))
+
+
 def test_claims_are_checked_on_our_numbers(study):
     params, paths = study
     level = {"maptrv2": 0.30, "mapex": 0.40, "m3tr": 0.50, "generalist": 0.495, "generalist_naive": 0.45}
-    for name, spec in params["models"].items():
-        path = paths.metrics / f"{name}.json"
-        metrics = json.loads(path.read_text())
-        key = spec["regime"] if spec["regime"].startswith("generalist") else spec["method"]
-        for entry in metrics["scenarios"].values():
-            entry["mAP_C"] = level.get(key, 0.1)
-        path.write_text(json.dumps(metrics))
+    models = params["models"]
+
+    def key(name):
+        spec = models[name]
+        return spec["regime"] if spec["regime"].startswith("generalist") else spec["method"]
+
+    _set_mAP_C(paths, models, lambda name: level.get(key(name), 0.1))
     results, cfg = collect_results(params, paths)
     claims = write_report(results, cfg, paths).tables[0]
     assert claims.key == "claims"
@@ -345,23 +355,12 @@ def test_claims_are_checked_on_our_numbers(study):
     assert verdicts == ["yes", "yes", "yes", "yes"]
     assert "generalist 49.5 vs experts 46.0" in claims.blocks[0].rows[2][1]  # (4 x 50 + 30) / 5
     # a generalist far below the experts does not match them, nor help the no-prior case
-    level["generalist"] = 0.2
-    for name, spec in params["models"].items():
-        if spec["regime"] == "generalist":
-            path = paths.metrics / f"{name}.json"
-            metrics = json.loads(path.read_text())
-            for entry in metrics["scenarios"].values():
-                entry["mAP_C"] = 0.2
-            path.write_text(json.dumps(metrics))
+    _set_mAP_C(paths, [n for n, spec in models.items() if spec["regime"] == "generalist"], lambda name: 0.2)
     results, cfg = collect_results(params, paths)
     rows = write_report(results, cfg, paths).tables[0].blocks[0].rows
     assert [r[-1] for r in rows] == ["yes", "yes", "no", "no"]
     # models that learned nothing (all 0) give no verdict rather than a spurious "yes"
-    for path in paths.metrics.glob("*.json"):
-        metrics = json.loads(path.read_text())
-        for entry in metrics["scenarios"].values():
-            entry["mAP_C"] = 0.0
-        path.write_text(json.dumps(metrics))
+    _set_mAP_C(paths, [path.stem for path in paths.metrics.glob("*.json")], lambda name: 0.0)
     results, cfg = collect_results(params, paths)
     rows = write_report(results, cfg, paths).tables[0].blocks[0].rows
     assert [r[-1] for r in rows] == ["n/a"] * 4

@@ -338,6 +338,20 @@ def _completion_block(
     return Block(title, columns, rows, notes, source)
 
 
+def _side_by_side_blocks(
+    ours_groups: list[tuple[str, dict[str, list[Line]]]], paper_label: str, paper: dict[str, list[Line]], metric_label: str
+) -> list[Block]:
+    """One :func:`_side_by_side` block per dataset of ``ours_groups`` that has rows in common with the paper."""
+    blocks = []
+    for dataset, ours in ours_groups:
+        side = _side_by_side(
+            f"Side by side: {metric_label} of {dataset} (ours) and {paper_label} (paper)", ours, paper, metric_label
+        )
+        if side is not None:
+            blocks.append(side)
+    return blocks
+
+
 def _side_by_side(title: str, ours: dict[str, list[Line]], paper: dict[str, list[Line]], metric_label: str) -> Block | None:
     """mAP of every (method, scenario) row in ours and in the paper, next to each other."""
     paper_index = {(g, line.scenario): line for g, lines in paper.items() for line in lines}
@@ -405,10 +419,7 @@ def completion_table(results: StudyResults, kind: str) -> Table:
                 "Δ mAP^C vs MapEX", _paper_notes(section, results.paper), "paper",
             )
         )
-        for dataset, ours in ours_groups:
-            side = _side_by_side(f"Side by side: mAP^C of {dataset} (ours) and {section.get('dataset', kind)} (paper)", ours, groups, "mAP^C")
-            if side is not None:
-                blocks.append(side)
+        blocks += _side_by_side_blocks(ours_groups, section.get("dataset", kind), groups, "mAP^C")
     layout = "AV2-style" if kind == "av2" else "nuScenes-style"
     return Table(
         key, number, f"Table {number}: {layout} map completion (AP^C per class, mAP^C)", blocks,
@@ -476,10 +487,7 @@ def masking_ablation_table(results: StudyResults) -> Table:
                 _paper_notes(paper["av2_no_augmentation_ablation"], paper), "paper",
             )
         )
-        for dataset, ours in ours_groups:
-            side = _side_by_side(f"Side by side: mAP^C of {dataset} (ours) and av2 (paper)", ours, groups, "mAP^C")
-            if side is not None:
-                blocks.append(side)
+        blocks += _side_by_side_blocks(ours_groups, "av2", groups, "mAP^C")
     return Table(
         "table2_masking_ablation", 2, "Table 2: map masking as augmentation — the generalist trained naively (each training sample under one scenario) vs with masking augmentation (every sample under every scenario)",
         blocks, ["Both are single models for every scenario; the naive generalist sees the same data split into one part per scenario."],
@@ -584,10 +592,7 @@ def all_elements_table(results: StudyResults) -> Table:
                 _paper_notes(section, results.paper), "paper",
             )
         )
-        for dataset, ours in ours_groups:
-            side = _side_by_side(f"Side by side: mAP of {dataset} (ours) and av2 (paper)", ours, groups, "mAP")
-            if side is not None:
-                blocks.append(side)
+        blocks += _side_by_side_blocks(ours_groups, "av2", groups, "mAP")
     return Table(
         "table5_av2_all_elements", 5, "Table 5 (supplementary): AV2-style AP over all map elements, prior elements included",
         blocks, ["Mean rows average the four prior scenarios (no no_prior row), as in the paper."],
