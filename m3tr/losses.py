@@ -133,6 +133,7 @@ class SetCriterion(nn.Module):
         self.point_dims = cfg.point_dims
         self.num_classes = cfg.num_classes
         self.o2m_k = cfg.o2m_k
+        self.o2m_prior = cfg.o2m_prior
         lc = cfg.loss
         self.alpha, self.gamma, self.seg_pos_weight = lc.focal_alpha, lc.focal_gamma, lc.seg_pos_weight
         self.seg_classes, self.seg_thickness = lc.seg_classes, lc.seg_thickness_px
@@ -233,11 +234,13 @@ class SetCriterion(nn.Module):
 
     # -- the objective --------------------------------------------------------------------
 
-    def group_losses(self, layers: list[dict], targets: list[Targets], prior_queries, repeat: int, suffix: str) -> dict:
+    def group_losses(
+        self, layers: list[dict], targets: list[Targets], prior_queries, repeat: int, suffix: str, repeat_all: int = 0
+    ) -> dict:
         losses = {}
         n_layers = len(layers)
         for li, out in enumerate(layers):
-            matches = self.matcher(out["pred_logits"], out["pred_points"], targets, prior_queries, repeat)
+            matches = self.matcher(out["pred_logits"], out["pred_points"], targets, prior_queries, repeat, repeat_all)
             num_pos = max(float(sum(len(m.query) for m in matches)), 1.0)
             sfx = suffix + ("" if li == n_layers - 1 else f"_d{li}")
             part = self.loss_labels(out["pred_logits"], targets, matches, num_pos)
@@ -260,8 +263,11 @@ class SetCriterion(nn.Module):
         if "one2many" in outputs:
             o2m = outputs["one2many"]
             layers = o2m["aux_outputs"] + [{"pred_logits": o2m["pred_logits"], "pred_points": o2m["pred_points"]}]
-            prior_q = [torch.nonzero(r).flatten() for r in o2m["is_prior_query"]]
-            losses.update(self.group_losses(layers, targets, prior_q, self.o2m_k, "_o2m"))
+            if self.o2m_prior == "mmp":  # the prior sits in slot j of every tile: k copies of the masked GT
+                prior_q = [torch.nonzero(r).flatten() for r in o2m["is_prior_query"]]
+                losses.update(self.group_losses(layers, targets, prior_q, self.o2m_k, "_o2m"))
+            else:  # smp: prior GT j -> learned O2M query j, then k - 1 copies of all GT
+                losses.update(self.group_losses(layers, targets, prior_q, 1, "_o2m", repeat_all=self.o2m_k - 1))
         if "bev_seg" in outputs:
             losses.update(self.loss_seg(outputs["bev_seg"], batch, outputs["bev_extent_m"]))
         view = outputs.get("image_view")

@@ -10,6 +10,11 @@ and in which of the GT's equivalent point orders:
   to the GT rows that are *not* in the prior (the masked GT); in the one-to-many group
   (MapTRv2) the masked GT is repeated ``repeat`` times, so each masked element gets up to
   ``repeat`` queries;
+* ``repeat_all`` further copies of *all* GT rows, prior ones included, join the
+  Hungarian part: the one-to-many group of a model whose prior enters the one-to-one
+  group only (``o2m_prior: smp``, MapEX) has the first copy of the prior elements
+  pre-attributed to the first learned one-to-many queries and its other ``k - 1``
+  copies of all GT matched, as in the released M3TR code;
 * the cost is ``cost_cls * focal + cost_pts * L1`` (MapTRv2's ``FocalLossCost`` and
   ``OrderedPtsL1Cost``: L1 summed over the ``P x D`` normalised coordinates), minimised
   over the equivalent point orders of each GT element: polylines forward and reversed,
@@ -144,6 +149,7 @@ class PriorAwareMatcher:
         targets: list[Targets],
         prior_queries: list[torch.Tensor] | None = None,
         repeat: int = 1,
+        repeat_all: int = 0,
     ) -> list[Match]:
         """Match one query group.
 
@@ -154,6 +160,8 @@ class PriorAwareMatcher:
                 ``targets[i].prior_gt`` (tiled: ``len = tiles * len(prior_gt)``, query
                 ``prior_queries[i][t]`` -> GT ``prior_gt[t % len(prior_gt)]``); ``None`` = none.
             repeat: times the masked GT is repeated for the Hungarian part (O2M: ``k``).
+            repeat_all: times *all* GT rows, prior ones included, are added to the
+                Hungarian part (SMP's one-to-many group: ``k - 1``, with ``repeat = 1``).
 
         Returns:
             Per sample :class:`Match` (pre-attributed pairs first, then Hungarian pairs).
@@ -171,7 +179,7 @@ class PriorAwareMatcher:
             masked = torch.ones(m, dtype=torch.bool)
             masked[prior_gt] = False
             fq = torch.nonzero(free_q).flatten()
-            mg = torch.nonzero(masked).flatten().repeat(repeat)
+            mg = torch.cat([torch.nonzero(masked).flatten().repeat(repeat), torch.arange(m).repeat(repeat_all)])
             hq = hg = torch.zeros(0, dtype=torch.long)
             if len(fq) and len(mg):
                 sub = c_i[fq][:, mg].numpy().astype(np.float64)

@@ -139,6 +139,57 @@ def test_one_to_many_repeats_masked_gt_and_tiles_prior():
     pairs = list(zip(m.query.tolist(), m.gt.tolist()))
     assert all(gt == 2 for qi, gt in pairs if qi in tiled.tolist())
     assert all(qi in tiled.tolist() for qi, gt in pairs if gt == 2)
-    # SMP: no prior queries in O2M and the prior GT is not a target there
-    m = PriorAwareMatcher()(logits, points, [tgt], None, repeat=k)[0]
-    assert torch.bincount(m.gt, minlength=4).tolist() == [k, k, 0, k]
+    # SMP (the released rule): prior GT j is pre-attributed to learned O2M query j (first tile),
+    # the masked GT joins the Hungarian part once, and k - 1 copies of *all* GT, prior included
+    m = PriorAwareMatcher()(logits, points, [tgt], [torch.tensor([0])], repeat=1, repeat_all=k - 1)[0]
+    assert torch.bincount(m.gt, minlength=4).tolist() == [k, k, k, k]
+    assert (m.query[0].item(), m.gt[0].item()) == (0, 2)
+    assert sum(1 for qi, gt in zip(m.query.tolist(), m.gt.tolist()) if gt == 2 and qi != 0) == k - 1  # matched, not tiled
+    assert len(set(m.query.tolist())) == len(m.query)
+
+
+def test_smp_second_copy_targets_include_prior_elements():
+    """The criterion's O2M group of an SMP model: prior GT targets beyond the pre-attributed copy."""
+    from m3tr.losses import SetCriterion
+    from m3tr.model.config import ModelConfig
+
+    calls = []
+
+    class Recording(PriorAwareMatcher):
+        def __call__(self, logits, points, targets, prior_queries=None, repeat=1, repeat_all=0):
+            out = super().__call__(logits, points, targets, prior_queries, repeat, repeat_all)
+            calls.append((logits.shape[1], repeat, repeat_all, out))
+            return out
+
+    g = torch.Generator().manual_seed(7)
+    for o2m_prior, expect_prior_targets in (("smp", 3), ("mmp", 3)):
+        calls.clear()
+        cfg = ModelConfig(
+            num_queries=6, o2m_k=3, num_points=P, point_dims=D, decoder_layers=1, o2m_prior=o2m_prior, point_encoder="A"
+        )
+        crit = SetCriterion(cfg, Recording())
+        tgt = _random_targets(g, 4)
+        tgt.prior_gt = torch.tensor([1])
+        q_o2m = 6 * 3
+        is_prior = torch.zeros(1, 6, dtype=torch.bool)
+        is_prior[0, 0] = True
+        o2m_prior_q = torch.zeros(1, q_o2m, dtype=torch.bool)
+        if o2m_prior == "mmp":
+            o2m_prior_q[0, [0, 6, 12]] = True
+        outputs = {
+            "pred_logits": torch.randn(1, 6, NC, generator=g), "pred_points": torch.rand(1, 6, P, D, generator=g),
+            "aux_outputs": [], "is_prior_query": is_prior, "prior_gt_index": [tgt.prior_gt],
+            "one2many": {"pred_logits": torch.randn(1, q_o2m, NC, generator=g),
+                         "pred_points": torch.rand(1, q_o2m, P, D, generator=g), "aux_outputs": [],
+                         "is_prior_query": o2m_prior_q},
+        }
+        crit.targets = lambda batch, prior, device, t=tgt: [t]
+        crit(outputs, {})
+        o2m_match = calls[-1][3][0]
+        assert calls[-1][0] == q_o2m
+        assert int((o2m_match.gt == 1).sum()) == expect_prior_targets
+        prior_queries = o2m_match.query[o2m_match.gt == 1].tolist()
+        if o2m_prior == "smp":
+            assert 0 in prior_queries and len(set(prior_queries) - {0}) == 2  # two Hungarian copies
+        else:
+            assert sorted(prior_queries) == [0, 6, 12]  # the tiled prior slots only

@@ -234,7 +234,16 @@ def test_the_published_paper_file_fills_every_paper_block(study):
     report = write_report(results, cfg, paths)
     assert all(any(b.source == "paper" for b in t.blocks) for t in report.tables if t.key != "claims")
     md = _table(paths, "table2_masking_ablation")
-    assert _row(md, "M3TR generalist, naive (no masking augmentation)", "mean", block="Paper")[7] == "51.5"
+    naive = "M3TR generalist, naive (no masking augmentation)"
+    assert _row(md, naive, "mean", block="Paper")[7] == "51.5"
+    # the paper's own Δ column (against MapEX) beside ours (against the full generalist)
+    assert "Δ mAP<sup>C</sup> vs masking augmentation | Δ mAP<sup>C</sup> vs MapEX (the paper's column)" in md
+    assert _row(md, naive, "mean", block="Paper")[8:10] == ["-0.6", "+1.6"]  # 51.5 - 52.1, 51.5 - 49.9
+    assert _row(md, naive, "ego_lane_masked", block="Paper")[9] == "+3.8"  # 56.0 - 52.2 (MapEX expert)
+    ours = _row(md, naive, "ego_lane_masked")
+    m_naive = json.loads((paths.metrics / "av2_m3tr_naive.json").read_text())["scenarios"]["ego_lane_masked"]["mAP_C"]
+    m_mapex = json.loads((paths.metrics / "av2_mapex_ego_lane_masked.json").read_text())["scenarios"]["ego_lane_masked"]["mAP_C"]
+    assert ours[9].startswith(f"{100 * (m_naive - m_mapex):+.1f} [")
 
 
 def test_html_report_is_self_contained(study):

@@ -184,6 +184,7 @@ def method_block(
     reference_group: str | None = None,
     delta_label: str | None = None,
     n_scenarios: int | None = None,
+    extra_delta: tuple[str, list[Line]] | None = None,
 ) -> Block:
     """One block of rows per (method group, scenario): tables 1/4, 2 and 5.
 
@@ -197,22 +198,29 @@ def method_block(
             rows and MapTRv2's have no delta.
         delta_label: header of the delta column (``None``: no delta column).
         n_scenarios: prior scenarios the table serves; given, adds the deployment columns.
+        extra_delta: ``(header, reference lines)``: a second delta column, against lines that
+            are not rows of the block (Table 2's Δ against MapEX, the paper's own column).
     """
     ours = source == "ours"
     columns = HEAD_COLUMNS + _class_columns(metric)
     if delta_label is not None:
         columns.append(delta_label)
+    if extra_delta is not None:
+        columns.append(extra_delta[0])
     if n_scenarios is not None:
         columns += DEPLOYMENT_COLUMNS
     if ours:
         columns += PROVENANCE_COLUMNS
     reference = {line.scenario: line for line in groups.get(reference_group, [])} if reference_group else {}
+    extra = {line.scenario: line for line in extra_delta[1]} if extra_delta is not None else {}
     rows = []
     for group, lines in groups.items():
         for line in lines:
             row = [METHOD_LABELS.get(group, group), line.scenario] + value_cells(line)
             if delta_label is not None:
                 row.append(MISSING if group in (reference_group, "maptrv2") else delta_cell(line, reference.get(line.scenario)))
+            if extra_delta is not None:
+                row.append(MISSING if group == "maptrv2" else delta_cell(line, extra.get(line.scenario)))
             if n_scenarios is not None:
                 row += list(_deployment(group, n_scenarios))
             if ours:
@@ -374,15 +382,21 @@ def masking_ablation_table(results: StudyResults) -> Table:
     """Table 2: the generalist without map masking as augmentation (naive split by scenario)."""
     scenarios = EVAL_SCENARIOS["av2"]
     delta_label = "Δ mAP^C vs masking augmentation"
+    mapex_label = "Δ mAP^C vs MapEX (the paper's column)"
     blocks = []
     ours_groups: list[tuple[str, dict[str, list[Line]]]] = []
     for dataset in _datasets_of_kind(results, "av2"):
         roles = [Role(dataset, "m3tr", "generalist"), Role(dataset, "m3tr", "generalist_naive")]
-        assigned = resolve_roles(results.plan, roles)
+        mapex_roles = {s: Role(dataset, "mapex", "expert", s) for s in scenarios}
+        no_prior = Role(dataset, "maptrv2", "no_prior")
+        assigned = resolve_roles(results.plan, roles + list(mapex_roles.values()) + [no_prior])
         groups = {}
         for group, role in zip(("m3tr_generalist", "m3tr_generalist_naive"), roles):
             lines = [our_line(results, group, s, assigned[role], "AP_C") for s in scenarios + ("no_prior",)]
             groups[group] = lines + [mean_line(group, lines)]
+        mapex = [our_line(results, "mapex_expert", s, assigned[r], "AP_C") for s, r in mapex_roles.items()]
+        mapex.append(our_line(results, "mapex_expert", "no_prior", assigned[no_prior], "AP_C"))
+        mapex.append(mean_line("mapex_expert", mapex))
         # naive first, as in the paper's table
         groups = {"m3tr_generalist_naive": groups["m3tr_generalist_naive"], "m3tr_generalist": groups["m3tr_generalist"]}
         ours_groups.append((dataset, groups))
@@ -390,7 +404,7 @@ def masking_ablation_table(results: StudyResults) -> Table:
             method_block(
                 f"Ours: {results.plan.dataset_label(dataset)}", groups, "AP_C",
                 our_notes(results, dataset, list(assigned.values()), "AP^C (percent)"), "ours",
-                reference_group="m3tr_generalist", delta_label=delta_label,
+                reference_group="m3tr_generalist", delta_label=delta_label, extra_delta=(mapex_label, mapex),
             )
         )
     if not blocks:
@@ -402,6 +416,7 @@ def masking_ablation_table(results: StudyResults) -> Table:
         full_rows = paper.get("av2_map_completion", {}).get("rows", [])
         naive = [line for s in names if (line := paper_line(naive_rows, "m3tr_generalist_naive", s))]
         full = [line for s in names if (line := paper_line(full_rows, "m3tr_generalist", s))]
+        paper_mapex = [line for s in names if (line := paper_line(full_rows, "mapex_expert", s))]
         groups = {"m3tr_generalist_naive": naive}
         if full:
             groups["m3tr_generalist"] = full
@@ -409,6 +424,7 @@ def masking_ablation_table(results: StudyResults) -> Table:
             method_block(
                 "Paper: av2", groups, "AP_C", paper_notes(paper["av2_no_augmentation_ablation"], paper), "paper",
                 reference_group="m3tr_generalist", delta_label=delta_label,
+                extra_delta=(mapex_label, paper_mapex),
             )
         )
         blocks += _side_by_side_blocks(ours_groups, "av2", groups, "mAP^C")
