@@ -28,6 +28,7 @@ stages:
       - models
       - model
       - train
+      - base
       - tables
       - predict
       - evaluate.split
@@ -194,6 +195,52 @@ stages:
       metrics:
         - data/scenarios/${key}/report.json:
             cache: false
+  # The shared prior-free base of each dataset (base: section): the maptrv2 preset of model:
+  # (no prior), trained once per dataset; every model of the dataset fine-tunes from it
+  # (train@ depends on models/base/<dataset>). With base.enabled: false it trains nothing and
+  # writes only models/base/<dataset>/run.json saying so (the paper profile: from scratch).
+  base:
+    foreach: ${datasets}
+    do:
+      cmd: >-
+        python stages/base.py --dataset ${key} --base-plan reports/plan/base/${key}.json --data data --models models
+      deps:
+        - stages/base.py
+        - m3tr/training
+        - m3tr/model
+        - m3tr/losses.py
+        - m3tr/matching.py
+        - m3tr/evaluation
+        - m3tr/datasets/av2.py
+        - m3tr/datasets/nuscenes.py
+        - m3tr/datasets/nuscenes_config.py
+        - m3tr/datasets/sensors.py
+        - m3tr/study.py
+        - m3tr/tracking.py
+        - m3tr/geometry.py
+        - m3tr/schema.py
+        - m3tr/config.py
+        - m3tr/errors.py
+        - m3tr/io.py
+        - m3tr/constants.py
+        - m3tr/stages.py
+        - reports/plan/base/${key}.json
+        - data/labels/${key}/samples.parquet
+        - data/labels/${key}/instances.parquet
+        - data/split/${key}/sample_splits.parquet
+        - data/scenarios/${key}/scenarios.parquet
+        - data/scenarios/${key}/scenario_samples.parquet
+        - data/synth/${key}
+      params:
+        - base
+        - model
+        - train
+        - evaluate.thresholds_m
+        - evaluate.num_sample_points
+        - evaluate.dims
+        - evaluate.max_predictions_per_sample
+      outs:
+        - models/base/${key}
   # ---- The study: one train -> predict -> evaluate chain per entry of the models: section.
   # Each stage reads only its own model's parameters (models.<name>) and plan file plus the
   # shared sections it uses, so changing one model re-runs only that model's chain and `tables`.
@@ -232,10 +279,12 @@ stages:
         - data/scenarios/${item.dataset}/scenarios.parquet
         - data/scenarios/${item.dataset}/scenario_samples.parquet
         - data/synth/${item.dataset}
+        - models/base/${item.dataset}
       params:
         - models.${key}
         - model
         - train
+        - base
         - evaluate.thresholds_m
         - evaluate.num_sample_points
         - evaluate.dims

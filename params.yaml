@@ -202,12 +202,15 @@ model:
 # checkpoints every epoch (checkpoints/<name>/<fingerprint>/ while training: a killed
 # dvc repro / dvc exp run resumes from there), best.pt by validation mAP^C.
 # Multi-GPU: torchrun --nproc_per_node N stages/train.py --model NAME.
-# The default budget is bounded so that the 19 models of the study train in about an hour
-# on a 2-core CPU (3 x 60 optimizer steps each); models learn little in that budget. The
-# paper profile (profiles/paper.yaml) and GPU users lift it (epochs, max_steps_per_epoch: null).
+# The default budget is each model's fine-tune from its dataset's shared base (base: below):
+# epochs over the base training samples in the paper's ratios (experts and MapTRv2 24, the AV2
+# generalist 54, the nuScenes generalist 224 vs 110 for experts): 4 epochs of 50 optimizer steps
+# for experts and MapTRv2 (200 steps), 9 for the AV2 generalist and the naive generalist
+# (450 steps; 54/24 = 2.25), 8 for the nuScenes generalist (400 steps; 224/110 = 2.04), their
+# models: overrides. The paper profile (profiles/paper.yaml) trains from scratch, whole epochs.
 train:
-  epochs: 3
-  epoch_over: pairs            # pairs: an epoch passes over the regime's (sample, scenario) pairs |
+  epochs: 4
+  epoch_over: samples          # pairs: an epoch passes over the regime's (sample, scenario) pairs |
                                # samples: over the base training samples (the paper's count)
   batch_size: 2                # per process
   grad_accum_steps: 1          # effective batch = batch_size x grad_accum_steps x processes
@@ -228,11 +231,26 @@ train:
   cache_lidar: true            # keep every (cropped) LiDAR sweep in memory
   checkpoint_every_steps: 0    # also checkpoint every N optimizer steps (0: per epoch only)
   log_every_steps: 1
-  val_every_epochs: 1
-  val_max_samples: 40          # per-epoch validation subset (null: the whole val split); evaluate@ uses all
-  max_steps_per_epoch: 60      # null: the whole epoch (epoch_over)
+  val_every_epochs: 4          # and always after the last epoch: experts validate once, the generalists 3 times
+  val_max_samples: 40          # validation subset (null: the whole val split); evaluate@ uses all
+  max_steps_per_epoch: 50      # null: the whole epoch (epoch_over; 672 steps at batch 2 on the default world)
   max_train_samples: null
   best_metric: mAP_C           # mAP_C | mAP (mean over the model's eval scenarios)
+
+# The shared prior-free base of each dataset (m3tr/training/config.py: BaseConfig): the
+# maptrv2 preset of model: (no prior), trained once per dataset by base@<dataset> into
+# models/base/<dataset>/ on train: with the overrides below; every model of the dataset then
+# starts from it (every tensor whose name and shape match; the prior-query encoders as
+# initialised) and trains its own train: budget. A CPU-budget deviation from the paper, which
+# trains every model from scratch (profiles/paper.yaml: enabled: false; docs/benchmark.md).
+base:
+  enabled: true
+  checkpoint: last             # last | best: the base's weights the models start from
+  train:                       # overrides of train: for the base: 4 x 500 = 2,000 optimizer steps
+    epochs: 4
+    max_steps_per_epoch: 500
+    warmup_steps: 100
+    val_every_epochs: 4        # one validation, at the end
 
 # Prediction of the evaluated split, evaluate.split (m3tr/training/config.py: PredictConfig):
 # predictions/<name>/predictions.parquet, every eval scenario of the model.
@@ -279,6 +297,7 @@ models:
     method: m3tr
     regime: generalist
     dataset: av2
+    train: {epochs: 9}         # 54/24 of an expert's epochs (the paper's AV2 ratio)
   # The rest of the study (every model a report table needs; `check` verifies the list).
   # AV2-style experts of the evaluated scenarios (the no_prior expert is maptrv2):
   m3tr_expert_ego_road_masked:
@@ -321,6 +340,7 @@ models:
     method: m3tr
     regime: generalist_naive
     dataset: av2
+    train: {epochs: 9}         # the generalist's optimizer steps (check enforces it)
   m3tr_b_smp_expert_ego_lane_masked:
     method: m3tr_b_smp
     regime: expert
@@ -360,6 +380,7 @@ models:
     method: m3tr
     regime: generalist
     dataset: nuscenes
+    train: {epochs: 8}         # 224/110 of an expert's epochs, rounded (the paper's nuScenes ratio)
 
 # The report stage (`tables`): the paper's six tables, figures, reports/index.html.
 tables:

@@ -37,6 +37,12 @@ per model for that model's stages, which read them (:func:`planned_model`), so t
 runs ``check`` before them. (The other sections of a model, ``train:`` and ``model:``, are
 the training's to check: :func:`m3tr.training.config.check_training`.)
 
+The ``base:`` section (the shared prior-free base each dataset's models fine-tune from,
+:class:`m3tr.training.config.BaseConfig`) enters the plan as each model's ``base`` entry
+(:func:`base_plan`: whether it is enabled and the base's budget), so that a change of the
+base re-plans, and re-trains, the models that start from it; ``check`` also writes one
+``reports/plan/base/<dataset>.json`` per dataset, read by ``base@<dataset>``.
+
 This module reads no other section's class and imports no other package of ``m3tr``: the
 report and the evaluation read the study through it without knowing the training or the
 model.
@@ -70,6 +76,12 @@ METHOD_PRESETS: dict[str, dict[str, Any]] = {
     "m3tr_b_smp": {"point_encoder": "B", "o2m_prior": "smp"},
     "m3tr_c_smp": {"point_encoder": "C", "o2m_prior": "smp"},
 }
+
+
+#: The folder under ``models/`` (and ``checkpoints/``) of the shared prior-free bases, one per dataset.
+BASE_DIR = "base"
+#: The method of the shared base: the detector without a prior.
+BASE_METHOD = "maptrv2"
 
 
 #: The dataset layouts the project reads (:mod:`m3tr.datasets`).
@@ -180,6 +192,11 @@ class ModelSpec(Checked):
         return self.method != "maptrv2"
 
 
+def base_spec(dataset: str) -> ModelSpec:
+    """What the shared base of ``dataset`` is: the prior-free detector (:data:`BASE_METHOD`)."""
+    return ModelSpec(method=BASE_METHOD, regime="no_prior", dataset=dataset)
+
+
 def load_models(params: str | Path | dict = "params.yaml") -> dict[str, ModelSpec]:
     """Parse the ``models:`` section: ``{name: ModelSpec}``."""
     data = params if isinstance(params, dict) else load_yaml(params)
@@ -243,6 +260,8 @@ class PlannedModel:
         epochs: training epochs (after the model's own ``train`` overrides).
         budget: the ``train:`` settings that decide its number of optimizer steps
             (:func:`model_budget`).
+        base: the shared base it starts from (:func:`base_plan`): ``{"enabled": false}``
+            (from scratch) or ``{"enabled": true, "checkpoint": ..., "budget": {...}}``.
     """
 
     name: str
@@ -252,6 +271,17 @@ class PlannedModel:
     scenarios: tuple[str, ...] = ()
     epochs: int | None = None
     budget: dict[str, Any] = field(default_factory=dict)
+    base: dict[str, Any] = field(default_factory=lambda: {"enabled": False})
+
+    @property
+    def steps(self) -> int | None:
+        """Its optimizer steps where the budget caps them (:func:`budget_steps`)."""
+        return budget_steps(self.budget)
+
+    @property
+    def base_steps(self) -> int | None:
+        """The optimizer steps of the base it starts from (None: from scratch, or not capped)."""
+        return budget_steps(self.base["budget"]) if self.base.get("enabled") else None
 
     def plays(self, role: Role) -> bool:
         if (self.dataset, self.method, self.regime) != (role.dataset, role.method, role.regime):
@@ -299,7 +329,8 @@ class Plan:
         try:
             datasets = {name: from_dict(DatasetSpec, d, f"{where}:datasets.{name}") for name, d in data["datasets"].items()}
             models = {name: PlannedModel(name=name, dataset=m["dataset"], method=m["method"], regime=m["regime"],
-                                         scenarios=tuple(m["scenarios"]), epochs=m["epochs"], budget=dict(m["budget"]))
+                                         scenarios=tuple(m["scenarios"]), epochs=m["epochs"], budget=dict(m["budget"]),
+                                         base=dict(m["base"]))
                       for name, m in data["models"].items()}
         except (KeyError, TypeError, AttributeError, ConfigError) as err:
             raise ConfigError(f"{where}: not a study plan written by the check stage ({type(err).__name__}: {err}); "
@@ -309,7 +340,7 @@ class Plan:
 
 def _model_json(m: PlannedModel) -> dict[str, Any]:
     return {"dataset": m.dataset, "method": m.method, "regime": m.regime, "scenarios": list(m.scenarios),
-            "epochs": m.epochs, "budget": m.budget}
+            "epochs": m.epochs, "budget": m.budget, "base": m.base}
 
 
 #: The ``train:`` settings that decide how many optimizer steps a training takes (its budget).
@@ -326,6 +357,29 @@ def model_budget(spec: ModelSpec, params: dict) -> dict[str, Any]:
     """
     train = {**(params.get("train") or {}), **spec.train}
     return {key: train.get(key) for key in BUDGET_KEYS}
+
+
+def budget_steps(budget: dict[str, Any]) -> int | None:
+    """Optimizer steps of a budget capped by ``max_steps_per_epoch``: ``epochs x max_steps_per_epoch``
+    (the training's count where an epoch holds at least that many steps); None when not capped."""
+    if budget.get("max_steps_per_epoch") is None or budget.get("epochs") is None:
+        return None
+    return int(budget["epochs"]) * int(budget["max_steps_per_epoch"])
+
+
+def base_plan(params: dict) -> dict[str, Any]:
+    """The shared base as the plan records it: ``{"enabled": false}``, or ``enabled``, ``checkpoint``
+    and its budget (:data:`BUDGET_KEYS` of ``train:`` with ``base.train``'s overrides).
+
+    The ``base:`` section is read as written; its own parse
+    (:func:`m3tr.training.config.check_base`, run by ``check``) checks it.
+    """
+    section = params.get("base") or {}
+    if not section.get("enabled"):
+        return {"enabled": False}
+    train = {**(params.get("train") or {}), **(section.get("train") or {})}
+    return {"enabled": True, "checkpoint": section.get("checkpoint", "last"),
+            "budget": {key: train.get(key) for key in BUDGET_KEYS}}
 
 
 def load_plan(params: str | Path | dict = "params.yaml") -> Plan:
@@ -365,6 +419,7 @@ def load_plan(params: str | Path | dict = "params.yaml") -> Plan:
             scenarios=tuple(spec.scenarios),
             epochs=budget["epochs"],
             budget=budget,
+            base=base_plan(data),
         )
     return Plan(models=models, datasets=datasets)
 
@@ -500,8 +555,9 @@ def check_study(params: str | Path | dict, report: list[str] | tuple[str, ...]) 
 
 
 def write_plan(plan: dict[str, Any], out: str | Path, model_dir: str | Path) -> None:
-    """Write the plan of :func:`check_study`: the whole plan to ``out`` and each model's entry to
-    ``model_dir/<model>.json`` (what that model's stages read; it changes only with that model)."""
+    """Write the plan of :func:`check_study`: the whole plan to ``out``, each model's entry to
+    ``model_dir/<model>.json`` (what that model's stages read; it changes only with that model)
+    and each dataset's base to ``model_dir/base/<dataset>.json`` (read by ``base@<dataset>``)."""
     write_json(out, plan)
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)
@@ -510,6 +566,14 @@ def write_plan(plan: dict[str, Any], out: str | Path, model_dir: str | Path) -> 
             stale.unlink()
     for name, entry in plan["models"].items():
         write_json(model_dir / f"{name}.json", {"name": name, **entry})
+    base_dir = model_dir / BASE_DIR
+    base_dir.mkdir(exist_ok=True)
+    for stale in base_dir.glob("*.json"):
+        if stale.stem not in plan["datasets"]:
+            stale.unlink()
+    bases = {m["dataset"]: m["base"] for m in plan["models"].values()}
+    for dataset in plan["datasets"]:
+        write_json(base_dir / f"{dataset}.json", {"dataset": dataset, **bases.get(dataset, {"enabled": False})})
 
 
 def read_plan(path: str | Path, report: list[str] | tuple[str, ...] | None = None) -> Plan:
@@ -551,6 +615,24 @@ def planned_model(name: str, params: str | Path | dict, plan_path: str | Path) -
         raise ConfigError(f"{plan_path}: planned for other parameters of model {name!r} than {_where(params)}'s; "
                           f"run dvc repro check (or stages/check.py)")
     return planned
+
+
+def planned_base(dataset: str, params: str | Path | dict, plan_path: str | Path) -> dict[str, Any]:
+    """The base of ``dataset`` as ``check`` planned it (``reports/plan/base/<dataset>.json``).
+
+    Raises:
+        ConfigError: a plan file of another dataset, or one of other ``base:`` parameters.
+        MissingFileError: no plan file (``check`` has not run).
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    planned = _read_json(plan_path)
+    if planned.get("dataset") != dataset:
+        raise ConfigError(f"{plan_path}: the base plan of dataset {planned.get('dataset')!r}, not of {dataset!r}")
+    entry = {k: v for k, v in planned.items() if k != "dataset"}
+    if entry != base_plan(data):
+        raise ConfigError(f"{plan_path}: planned for other base: parameters than {_where(params)}'s; "
+                          f"run dvc repro check (or stages/check.py)")
+    return entry
 
 
 def _read_json(path: str | Path) -> dict[str, Any]:

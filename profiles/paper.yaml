@@ -40,10 +40,13 @@ train:
   effective_batch_size: 32     # 8 x 4 GPUs; 1 GPU accumulates 4 batches, 2 GPUs 2, 4 GPUs 1
   max_steps_per_epoch: null
   val_max_samples: null
+  val_every_epochs: 1          # every epoch on the whole val split
   warmup_steps: 200            # released AV2 configs: warmup_iters=200, warmup_ratio=1/3
   lr: 6.0e-4
   min_lr_ratio: 0.001
   cache_lidar: false           # the whole sweep is read for the depth targets: do not keep 100k+ in memory
+base:
+  enabled: false               # the paper trains every model from scratch (no shared base)
 models:
   m3tr_generalist: {train: {epochs: 54}}
   m3tr_generalist_naive: {train: {epochs: 54}}

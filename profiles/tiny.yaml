@@ -25,8 +25,13 @@ generate:
   lidar_azimuth_steps: 360
   vehicles_per_log: 10
   workers: 1
-train:                         # a few optimizer steps per model
-  epochs: 2
-  max_steps_per_epoch: 3
+train:                         # a few optimizer steps per model: experts 4, generalists 9 / 8 (their epochs)
+  max_steps_per_epoch: 1
   warmup_steps: 2
   val_max_samples: 4
+base:                          # the shared base of each dataset: 4 optimizer steps
+  train:
+    epochs: 1
+    max_steps_per_epoch: 4
+    warmup_steps: 2
+    val_every_epochs: 1

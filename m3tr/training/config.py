@@ -5,16 +5,22 @@ The study's models (``models:``: method presets, regimes, scenarios, datasets) a
 own overrides) and :func:`model_section` (``model:`` with its method preset and overrides).
 :func:`check_training` parses both for every model before anything runs (the ``check``
 stage), and checks the camera encoder's ImageNet weights.
+
+The ``base:`` section (:class:`BaseConfig`) is the shared prior-free base every model of a
+dataset fine-tunes from: the ``maptrv2`` method preset of the ``model:`` section (no prior),
+trained once per dataset on :func:`base_train_config` (``train:`` with ``base.train``'s
+overrides). Fine-tuning from it is a CPU-budget deviation from the paper, which trains every
+model from scratch (``profiles/paper.yaml`` disables it; ``docs/benchmark.md``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from m3tr.config import Checked, ConfigError, FieldError, Range, from_dict, load_yaml, merge_overrides
-from m3tr.study import METHOD_PRESETS, ModelSpec, load_models
+from m3tr.study import BASE_DIR, METHOD_PRESETS, ModelSpec, base_spec, load_models
 
 
 @dataclass(frozen=True)
@@ -151,8 +157,47 @@ class PredictConfig(Checked):
     max_samples: Annotated[int | None, Range(ge=1)] = None
 
 
+@dataclass(frozen=True)
+class BaseConfig(Checked):
+    """The ``base:`` section: the shared prior-free base of each dataset.
+
+    When enabled, the ``base@<dataset>`` stage trains the ``maptrv2`` method preset of the
+    ``model:`` section (no prior) once per dataset into ``models/base/<dataset>/``, and
+    every model of that dataset starts from it: every tensor whose name and shape match is
+    copied (:func:`m3tr.training.init.load_matching`), the prior-query encoders and
+    anything else the base lacks keep their fresh initialisation. Then each model trains
+    its own ``train:`` budget (the fine-tune).
+
+    Attributes:
+        enabled: train the bases and fine-tune every model from its dataset's base (false:
+            every model trains from scratch and ``base@<dataset>`` only records that).
+        checkpoint: the base's weights the models start from: ``last`` (the end of its
+            training) or ``best`` (its best validation epoch).
+        train: overrides of the ``train:`` section for the base's training (its budget:
+            ``epochs``, ``max_steps_per_epoch``, ``warmup_steps``, ...), parsed strictly.
+    """
+
+    enabled: bool = False
+    checkpoint: Literal["best", "last"] = "last"
+    train: dict[str, Any] = field(default_factory=dict)
+
+
 def _where(params: str | Path | dict) -> str:
     return "params" if isinstance(params, dict) else str(params)
+
+
+def base_config(params: str | Path | dict = "params.yaml") -> BaseConfig:
+    """The ``base:`` section (absent: disabled), parsed strictly."""
+    data = params if isinstance(params, dict) else load_yaml(params)
+    return from_dict(BaseConfig, data.get("base") or {}, f"{_where(params)}:base")
+
+
+def base_train_config(params: str | Path | dict = "params.yaml") -> TrainConfig:
+    """The base's training: the ``train:`` section with ``base.train``'s overrides, parsed strictly."""
+    data = params if isinstance(params, dict) else load_yaml(params)
+    cfg = base_config(data if isinstance(params, dict) else params)
+    merged = merge_overrides(data.get("train", {}) or {}, cfg.train, f"{_where(params)}:base.train", TrainConfig)
+    return from_dict(TrainConfig, merged, f"{_where(params)}:base.train")
 
 
 def train_config(spec: ModelSpec, params: str | Path | dict = "params.yaml", name: str | None = None) -> TrainConfig:
@@ -238,8 +283,30 @@ def check_training(params: str | Path | dict = "params.yaml") -> None:
     from m3tr.model.config import ModelConfig
 
     data = params if isinstance(params, dict) else load_yaml(params)
-    for name, spec in load_models(data).items():
+    specs = load_models(data)
+    for name, spec in specs.items():
         train_config(spec, data, name)
         if "model" in data:
             from_dict(ModelConfig, model_section(spec, data, name), f"{_where(params)}:models.{name}.model")
+    check_base(data, specs, _where(params))
     check_camera_weights(data)
+
+
+def check_base(data: dict, specs: dict[str, ModelSpec], where: str = "params.yaml") -> None:
+    """The ``base:`` section and the base's training parse; no model is called ``base``
+    (``models/base/`` holds the bases).
+
+    Raises:
+        ConfigError: naming the key (``params.yaml:base.<key>``, ``params.yaml:base.train.<key>``).
+    """
+    from m3tr.model.config import ModelConfig
+
+    cfg = base_config(data)
+    base_train_config(data)
+    if BASE_DIR in specs:
+        raise ConfigError(f"{where}:models.{BASE_DIR}: the name {BASE_DIR!r} is taken by the shared bases "
+                          f"(models/{BASE_DIR}/<dataset>/); rename the model")
+    if cfg.enabled and "model" in data:
+        for dataset in sorted({s.dataset for s in specs.values()}):
+            from_dict(ModelConfig, model_section(base_spec(dataset), data, f"{BASE_DIR}/{dataset}"),
+                      f"{where}:model (the base of {dataset})")

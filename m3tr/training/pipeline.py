@@ -15,10 +15,19 @@ named by :func:`fingerprint`, the identity of everything the training reads (its
 parameters, the stage's tables and sensor files, the code), so a checkpoint of other
 parameters or data is never resumed. When the training has finished and its outputs are
 written, the folder is removed.
+
+The shared prior-free base of a dataset (the ``base:`` section) trains the same way with
+:func:`train_base` into ``<models_root>/base/<dataset>/`` (resume state in
+``<checkpoints_root>/base/<dataset>/<fingerprint>/``). With the base enabled, every model of
+the dataset starts from its checkpoint (:func:`m3tr.training.init.load_matching`: the tensors
+whose name and shape match) and trains its own budget; the base's checkpoint is one of the
+training's inputs (:meth:`Job.input_files`, its fingerprint), and its path, MLflow run and
+content digest are in the model's ``run.json`` (``init``) and MLflow run (``init.*`` tags).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -38,9 +47,17 @@ from m3tr.config import ConfigError, flatten, from_dict, load_yaml, to_dict
 from m3tr.datasets.sensors import SensorFiles
 from m3tr.io import write_json
 from m3tr.schema import write_table
-from m3tr.study import ModelSpec, model_spec
+from m3tr.study import BASE_DIR, ModelSpec, base_spec, model_spec
 from m3tr.training.checkpoint import load_checkpoint
-from m3tr.training.config import PredictConfig, TrainConfig, model_section, predict_config, train_config
+from m3tr.training.config import (
+    PredictConfig,
+    TrainConfig,
+    base_config,
+    base_train_config,
+    model_section,
+    predict_config,
+    train_config,
+)
 from m3tr.training.data import MapDataset, MapTables, TablePaths
 from m3tr.training.ddp import DistContext, init_distributed
 from m3tr.training.predict import predict
@@ -62,6 +79,7 @@ class Job:
     model_raw: dict[str, Any]
     train: TrainConfig
     paths: TablePaths
+    init_from: Path | None = None
 
     @property
     def model_config(self):
@@ -71,9 +89,9 @@ class Job:
 
     def input_files(self) -> list[Path]:
         """Every file the training reads besides the sensor files, fingerprinted by content
-        (:func:`fingerprint`). An input added to the training (e.g. a checkpoint it starts
-        from) belongs here, so that a checkpoint of other inputs is never resumed."""
-        return self.paths.files()
+        (:func:`fingerprint`): the tables and the checkpoint it starts from (``init_from``),
+        so that a checkpoint of other inputs is never resumed."""
+        return self.paths.files() + ([self.init_from] if self.init_from is not None else [])
 
 
 def resolve_job(name: str, params: str | Path | dict = "params.yaml", data_root: str | Path = "data") -> Job:
@@ -87,6 +105,42 @@ def resolve_job(name: str, params: str | Path | dict = "params.yaml", data_root:
               TablePaths.for_dataset(spec.dataset, data_root))
     job.model_config  # noqa: B018  (parse now: bad model keys fail before any work)
     return job
+
+
+def resolve_base_job(dataset: str, params: str | Path | dict = "params.yaml", data_root: str | Path = "data") -> Job:
+    """The shared base of ``dataset``: the prior-free method preset on ``model:``, trained on
+    ``train:`` with ``base.train``'s overrides (:func:`m3tr.training.config.base_train_config`)."""
+    data = params if isinstance(params, dict) else load_yaml(params)
+    spec = base_spec(dataset)
+    name = f"{BASE_DIR}/{dataset}"
+    job = Job(name, spec, model_section(spec, data, name), base_train_config(data), TablePaths.for_dataset(dataset, data_root))
+    job.model_config  # noqa: B018
+    return job
+
+
+def base_dir(dataset: str, models_root: str | Path) -> Path:
+    """``<models_root>/base/<dataset>/``: the outputs of ``base@<dataset>``."""
+    return Path(models_root) / BASE_DIR / dataset
+
+
+def base_checkpoint(dataset: str, params: dict, models_root: str | Path) -> Path | None:
+    """The base checkpoint the models of ``dataset`` start from (None: the base is disabled).
+
+    Raises:
+        MissingFileError: the base is enabled but ``base@<dataset>`` has not trained it (or
+            trained it disabled): run ``dvc repro base@<dataset>``.
+    """
+    from m3tr.errors import MissingFileError
+
+    cfg = base_config(params)
+    if not cfg.enabled:
+        return None
+    folder = base_dir(dataset, models_root)
+    path = folder / (BEST if cfg.checkpoint == "best" else CHECKPOINT)
+    if not path.is_file():
+        raise MissingFileError(f"{path}: base.enabled is true but the base of dataset {dataset!r} is not trained; "
+                               f"run dvc repro base@{dataset} (stages/base.py)")
+    return path
 
 
 def dataset_kwargs(model_cfg, cache_lidar: bool = False, training: bool = False) -> dict[str, Any]:
@@ -331,8 +385,52 @@ def train_model(
     """
     data = params if isinstance(params, dict) else load_yaml(params)
     job = resolve_job(name, data, data_root)
+    job = dataclasses.replace(job, init_from=base_checkpoint(job.spec.dataset, data, models_root))
+    return _train_job(job, data, Path(models_root) / name, models_root, track, evaluate, on_step, ctx,
+                      checkpoints_root_dir)
+
+
+def train_base(
+    dataset: str,
+    params: str | Path | dict = "params.yaml",
+    data_root: str | Path = "data",
+    models_root: str | Path = "models",
+    track: bool = True,
+    evaluate: EvaluateFn | None = None,
+    on_step: Callable[[int], None] | None = None,
+    ctx: DistContext | None = None,
+    checkpoints_root_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Train the shared prior-free base of ``dataset`` into ``<models_root>/base/<dataset>/``
+    (resuming a matching checkpoint), as :func:`train_model` trains a model.
+
+    With ``base.enabled: false`` nothing is trained: ``run.json`` says so (``{"enabled": false}``)
+    and the folder holds nothing else, so that the models, which depend on it, do not re-run.
+
+    Returns:
+        As :func:`train_model`, with ``enabled``; only ``enabled`` and ``dataset`` when disabled.
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    out_dir = base_dir(dataset, models_root)
+    if not base_config(data).enabled:
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        summary = {"enabled": False, "dataset": dataset}
+        if os.environ.get("RANK", "0") == "0":
+            write_json(out_dir / "run.json", summary)
+        log.info("base of %s: disabled (base.enabled: false); every model trains from scratch", dataset)
+        return summary
+    job = resolve_base_job(dataset, data, data_root)
+    summary = _train_job(job, data, out_dir, models_root, track, evaluate, on_step, ctx, checkpoints_root_dir)
+    return {"enabled": True, **summary}
+
+
+def _train_job(job: Job, data: dict, out_dir: Path, models_root: str | Path, track: bool, evaluate: EvaluateFn | None,
+               on_step: Callable[[int], None] | None, ctx: DistContext | None,
+               checkpoints_root_dir: str | Path | None) -> dict[str, Any]:
+    """Train ``job`` into ``out_dir`` (what :func:`train_model` and :func:`train_base` share)."""
+    name = job.name
     ctx = ctx or init_distributed(job.train.device)
-    out_dir = Path(models_root) / name
     model_cfg = job.model_config
     tables = MapTables(job.paths, model_cfg.num_points, model_cfg.point_dims)
     train_set = build_train_set(job, tables)
@@ -346,8 +444,9 @@ def train_model(
 
     seed_everything(job.train.seed)
     model, criterion = build_model(model_cfg)
+    init = _init_from(model, job.init_from) if job.init_from is not None else None
     config = {"name": name, "model": job.model_raw, "train": to_dict(job.train), "spec": to_dict(job.spec)}
-    run = _start_run(job, tables, work_dir, fp) if track and ctx.is_main else tracking.Run.disabled()
+    run = _start_run(job, tables, work_dir, fp, init) if track and ctx.is_main else tracking.Run.disabled()
     trainer = Trainer(model, criterion, train_set, job.train, work_dir, ctx=ctx,
                       validate=make_validator(job, tables, evaluate, data),
                       run=run, fingerprint=fp, config=config, on_step=on_step)
@@ -357,11 +456,27 @@ def train_model(
         run.end("KILLED")
         raise
     summary = _run_summary(job, tables, train_set, trainer, result, run, ctx, config)
+    summary["init"] = init
     if ctx.is_main:
         _write_outputs(out_dir, work_dir, summary, config, run)
     summary["step_losses"] = result.step_losses
     summary["resumed_from_step"] = result.resumed_from_step
     return summary
+
+
+def _init_from(model: torch.nn.Module, path: Path) -> dict[str, Any]:
+    """Start ``model`` from the checkpoint at ``path`` (:func:`m3tr.training.init.load_matching`);
+    what ``run.json`` and MLflow record of it: the checkpoint's path, MLflow run, step and digest,
+    and how many tensors were copied."""
+    from m3tr.training.init import load_matching
+
+    state = load_checkpoint(path)
+    report = load_matching(model, state["model"])
+    base_run = path.parent / "run.json"
+    source = json.loads(base_run.read_text()) if base_run.is_file() else {}
+    return {"checkpoint": str(path), "md5": _file_digest(path), "run_id": state.get("run_id"),
+            "model": source.get("model"), "global_step": source.get("global_step"), **report.summary(),
+            "kept_tensors": list(report.kept)}
 
 
 def _prepare_work_dir(name: str, out_dir: Path, work_dir: Path, fp: str, root: Path) -> None:
@@ -373,7 +488,7 @@ def _prepare_work_dir(name: str, out_dir: Path, work_dir: Path, fp: str, root: P
                  name, len(others), root / name)
 
 
-def _start_run(job: Job, tables: MapTables, work_dir: Path, fp: str) -> tracking.Run:
+def _start_run(job: Job, tables: MapTables, work_dir: Path, fp: str, init: dict[str, Any] | None = None) -> tracking.Run:
     """The training's MLflow run: the run of the resumed checkpoint (same fingerprint), or a new one."""
     resume_id = None
     ckpt = work_dir / CHECKPOINT
@@ -382,10 +497,14 @@ def _start_run(job: Job, tables: MapTables, work_dir: Path, fp: str) -> tracking
         if state.get("fingerprint") == fp:
             resume_id = state.get("run_id")
     s = job.spec
+    tags = {"method": s.method, "regime": s.regime, "scenario": ",".join(training_scenarios(s, tables)),
+            "model_name": job.name, "m3tr.role": "base" if job.name.startswith(f"{BASE_DIR}/") else "model"}
+    if init is not None:
+        tags.update({"init.checkpoint": init["checkpoint"], "init.md5": init["md5"], "init.run_id": init["run_id"],
+                     "init.global_step": init["global_step"], "init.copied_tensors": init["copied"]})
     return tracking.start_run(
         s.dataset, job.name,
-        tags={"method": s.method, "regime": s.regime, "scenario": ",".join(training_scenarios(s, tables)),
-              "model_name": job.name},
+        tags=tags,
         params={"model": job.model_raw, "train": to_dict(job.train), "spec": to_dict(s)},
         resume_run_id=resume_id,
     )
