@@ -20,6 +20,7 @@ import logging
 from m3tr.errors import run_main
 from m3tr.stages import parse_stage_args, stage_parser
 from m3tr.study import planned_base
+from m3tr.training.config import base_train_config
 from m3tr.training.pipeline import train_base
 
 
@@ -28,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
                           data="root of labels/, split/, scenarios/", models="outputs go to MODELS/base/<dataset>/")
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
     args = parse_stage_args(parser, argv)
+    base_train_config(args.params)  # a bad base: key fails here, naming it
     planned_base(args.dataset, args.params, args.base_plan)
     summary = train_base(args.dataset, args.params, args.data, args.models, track=not args.no_mlflow)
     if summary["enabled"]:

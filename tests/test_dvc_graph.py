@@ -151,10 +151,32 @@ def test_check_comes_before_the_stages_it_guards():
 
 def test_per_dataset_stages_follow_the_datasets_section():
     datasets = yaml.safe_load((REPO / "params.yaml").read_text())["datasets"]
-    for kind in ("split", "scenarios"):
+    for kind in ("split", "scenarios", "base"):
         assert {n.split("@")[1] for n in stages() if n.startswith(f"{kind}@")} == set(datasets)
     graph = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
-    assert graph["split"]["foreach"] == graph["scenarios"]["foreach"] == "${datasets}"
+    assert graph["split"]["foreach"] == graph["scenarios"]["foreach"] == graph["base"]["foreach"] == "${datasets}"
+
+
+def test_every_model_trains_after_its_datasets_base():
+    """``train@<model>`` depends on ``models/base/<dataset>`` (written by ``base@<dataset>``, which
+    reads its plan from ``check``) and on the ``base`` parameters; no other stage writes there."""
+    import networkx as nx
+    from dvc.repo import Repo
+
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    for dataset in params["datasets"]:
+        base = stages()[f"base@{dataset}"]
+        assert base["outs"] == [f"models/base/{dataset}"] and f"reports/plan/base/{dataset}.json" in base["deps"]
+        assert "base" in base["params"] and "train" in base["params"] and "model" in base["params"]
+    for name, spec in params["models"].items():
+        train = stages()[f"train@{name}"]
+        assert f"models/base/{spec['dataset']}" in train["deps"] and "base" in train["params"], name
+    repo = Repo(str(REPO))
+    by_name = {s.addressing: s for s in repo.index.graph.nodes}
+    assert nx.has_path(repo.index.graph, by_name["train@m3tr_generalist"], by_name["base@av2"])
+    assert nx.has_path(repo.index.graph, by_name["base@av2"], by_name["check"])
+    assert not nx.has_path(repo.index.graph, by_name["train@m3tr_generalist"], by_name["base@nuscenes"])
+    repo.close()
 
 
 @pytest.fixture()

@@ -114,6 +114,9 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
                    "--out", str(tmp / "s"), "--figures", str(tmp / "f")], "split.datasets: no entry for dataset 'nope'"),
         "scenarios": ([stage("scenarios"), "--dataset", "av2", "--labels", str(tmp / "empty"), "--split", str(tmp / "empty"),
                        "--out", str(tmp / "sc"), "--params", str(REPO / "params.yaml")], "samples table not found"),
+        "base": ([stage("base"), "--dataset", "av2", "--base-plan", str(plans / "base" / "av2.json"), "--data",
+                  str(tmp / "empty"), "--models", str(tmp / "m"), "--params", str(_params(tmp, base__train={"epochs": 0}))],
+                 "base.train.epochs: must be >= 1, got 0"),
         "train": ([stage("train"), *model("nope"), "--data", str(tmp / "empty"), "--models", str(tmp / "m"),
                    "--loss-curve", str(tmp / "c.json"), "--val-curve", str(tmp / "v.json"),
                    "--params", str(REPO / "params.yaml")], "unknown model 'nope'"),
@@ -160,8 +163,8 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, str]]
 
 
 COMMANDS = ["check", "generate", "convert_labels", "generate_nuscenes", "convert_labels_nuscenes", "split", "scenarios",
-            "train", "predict", "evaluate", "tables", "complete", "m3tr evaluate", "m3tr show", "m3tr profile", "m3tr seeds",
-            "m3tr complete"]
+            "base", "train", "predict", "evaluate", "tables", "complete", "m3tr evaluate", "m3tr show", "m3tr profile",
+            "m3tr seeds", "m3tr complete"]
 
 
 def test_every_stage_and_subcommand_is_covered():

@@ -158,10 +158,10 @@ def test_check_keeps_the_naive_generalist_on_the_generalists_budget(fake_resnet5
     params["models"]["m3tr_generalist_naive"]["scenarios"] = ["ego_lane_masked", "boundaries_only"]
     with pytest.raises(ConfigError, match="scenarios"):
         check(params)
-    # the default profile counts epochs over the pairs, capped per epoch: allowed, with a warning when uncapped
+    # epochs over the pairs, capped per epoch: allowed, with a warning when uncapped
     default = load_yaml(REPO / "params.yaml")
     check(default)
-    default["train"]["max_steps_per_epoch"] = None
+    default["train"].update(epoch_over="pairs", max_steps_per_epoch=None)
     with caplog.at_level(logging.WARNING):
         check(default)
     assert "epoch_over is 'pairs'" in caplog.text

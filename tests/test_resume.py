@@ -1,11 +1,12 @@
 """A ``dvc repro`` killed during training resumes on the next run of the same command and ends
 with the weights of an uninterrupted run; a checkpoint of other parameters is never resumed.
 
-One model (``maptrv2`` on the AV2-style tiny world) in a fresh clone: the data stages run
-once, then ``dvc repro train@maptrv2`` is killed (SIGKILL to DVC and the stage, as a power
-cut would) right after a mid-epoch checkpoint; the same command after a parameter change
-trains from scratch, after the change is undone it resumes; ``dvc repro -f`` then trains
-uninterrupted, and both trainings end with the same weights bit for bit.
+One model (``maptrv2`` on the AV2-style tiny world, fine-tuned from the shared base) in a
+fresh clone: the data stages and ``base@av2`` run once, then ``dvc repro train@maptrv2`` is
+killed (SIGKILL to DVC and the stage, as a power cut would) right after a mid-epoch
+checkpoint; the same command after a parameter change trains from scratch, after the change
+is undone it resumes; ``dvc repro -f`` then trains uninterrupted, and both trainings end with
+the same weights bit for bit.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def repo(tmp_path_factory) -> Path:
     (clone / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     sh(["git", "add", "-A"], clone)
     sh(["git", "commit", "-qm", "tiny study of one model"], clone)
-    dvc("repro", "scenarios@av2", cwd=clone, timeout=1500)
+    dvc("repro", "base@av2", cwd=clone, timeout=1500)  # the data stages and the shared base maptrv2 starts from
     return clone
 
 

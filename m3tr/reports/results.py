@@ -183,6 +183,36 @@ def epochs_text(models: Iterable[PlannedModel]) -> str:
     return "/".join(str(e) for e in epochs) if epochs else MISSING
 
 
+def _steps_text(values: Iterable[int | None]) -> str:
+    steps = sorted({v for v in values if v is not None})
+    return "/".join(f"{v:,}" for v in steps)
+
+
+def _budget_text(steps: str, models: list[PlannedModel]) -> str:
+    return f"{steps} steps" if steps else f"{epochs_text(models)} epochs"
+
+
+def training_note(models: Iterable[PlannedModel]) -> str:
+    """How a block's models were trained: "fine-tuned N steps from a shared prior-free base of M
+    steps" (``base.enabled``), or from scratch; steps where ``max_steps_per_epoch`` caps them,
+    epochs otherwise."""
+    models = list(models)
+    tuned = [m for m in models if m.base.get("enabled")]
+    scratch = [m for m in models if not m.base.get("enabled")]
+    parts = []
+    if tuned:
+        own = _budget_text(_steps_text(m.steps for m in tuned), tuned)
+        base_steps = _steps_text(m.base_steps for m in tuned)
+        base = f"{base_steps} steps" if base_steps else "/".join(
+            sorted({str(m.base["budget"].get("epochs")) for m in tuned})) + " epochs"
+        parts.append(f"fine-tuned {own} from a shared prior-free base of {base} (the MapTRv2 configuration "
+                     f"without a prior, one per dataset, every row from the same checkpoint; a CPU-budget "
+                     f"deviation from the paper, which trains every model from scratch)")
+    if scratch:
+        parts.append(f"from scratch, {_budget_text(_steps_text(m.steps for m in scratch), scratch)}")
+    return "Training: " + ("; ".join(parts) or "no model")
+
+
 def _splits(results: StudyResults, models: Iterable[PlannedModel]) -> str:
     splits = sorted({str(results.metrics.get(m.name, {}).get("split")) for m in models if m.name in results.metrics})
     return ", ".join(splits) if splits else "not evaluated"
@@ -227,6 +257,7 @@ def our_notes(results: StudyResults, dataset: str, models: Iterable[PlannedModel
     return [
         f"Dataset: {results.plan.dataset_label(dataset)}",
         f"Profile: {results.profile} · split: {_splits(results, models)} · epochs per row in the table",
+        training_note(models),
         f"Metric: {metric_text}; evaluation parameters: {_eval_params(results, models)}",
         intervals_note(results, models),
     ]
