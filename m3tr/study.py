@@ -382,6 +382,14 @@ def base_plan(params: dict) -> dict[str, Any]:
             "budget": {key: train.get(key) for key in BUDGET_KEYS}}
 
 
+def dataset_base_plan(dataset: str, params: dict) -> dict[str, Any]:
+    """The base of ``dataset`` as planned: :func:`base_plan`, or ``{"enabled": false}`` when no
+    model of ``models:`` is trained on the dataset (nothing would start from it)."""
+    if not any(spec.dataset == dataset for spec in load_models(params).values()):
+        return {"enabled": False}
+    return base_plan(params)
+
+
 def load_plan(params: str | Path | dict = "params.yaml") -> Plan:
     """Read the ``models:`` and ``datasets:`` sections into a :class:`Plan`.
 
@@ -629,7 +637,7 @@ def planned_base(dataset: str, params: str | Path | dict, plan_path: str | Path)
     if planned.get("dataset") != dataset:
         raise ConfigError(f"{plan_path}: the base plan of dataset {planned.get('dataset')!r}, not of {dataset!r}")
     entry = {k: v for k, v in planned.items() if k != "dataset"}
-    if entry != base_plan(data):
+    if entry != dataset_base_plan(dataset, data):
         raise ConfigError(f"{plan_path}: planned for other base: parameters than {_where(params)}'s; "
                           f"run dvc repro check (or stages/check.py)")
     return entry

@@ -144,6 +144,13 @@ def test_default_base_section_and_the_base_plan_files(tmp_path):
     for dataset in ("av2", "nuscenes"):
         path = tmp_path / "plan" / "base" / f"{dataset}.json"
         assert planned_base(dataset, params, path) == base_plan(params)
+    # a dataset no model trains on has no base to train (a one-dataset study)
+    only_av2 = copy.deepcopy(params)
+    only_av2["models"] = {k: v for k, v in params["models"].items() if v["dataset"] == "av2"}
+    only_av2["tables"]["datasets"] = ["av2"]
+    write_plan(check_study(only_av2, ["av2"]), tmp_path / "one.json", tmp_path / "one")
+    assert planned_base("nuscenes", only_av2, tmp_path / "one" / "base" / "nuscenes.json") == {"enabled": False}
+    assert planned_base("av2", only_av2, tmp_path / "one" / "base" / "av2.json")["enabled"]
     other = copy.deepcopy(params)
     other["base"]["train"]["epochs"] = 5
     with pytest.raises(ConfigError, match="run dvc repro check"):

@@ -47,7 +47,7 @@ from m3tr.config import ConfigError, flatten, from_dict, load_yaml, to_dict
 from m3tr.datasets.sensors import SensorFiles
 from m3tr.io import write_json
 from m3tr.schema import write_table
-from m3tr.study import BASE_DIR, ModelSpec, base_spec, model_spec
+from m3tr.study import BASE_DIR, ModelSpec, base_spec, dataset_base_plan, model_spec
 from m3tr.training.checkpoint import load_checkpoint
 from m3tr.training.config import (
     PredictConfig,
@@ -404,21 +404,23 @@ def train_base(
     """Train the shared prior-free base of ``dataset`` into ``<models_root>/base/<dataset>/``
     (resuming a matching checkpoint), as :func:`train_model` trains a model.
 
-    With ``base.enabled: false`` nothing is trained: ``run.json`` says so (``{"enabled": false}``)
-    and the folder holds nothing else, so that the models, which depend on it, do not re-run.
+    With ``base.enabled: false``, or when no model of ``models:`` is trained on the dataset,
+    nothing is trained: ``run.json`` says so (``{"enabled": false}``) and the folder holds
+    nothing else, so that the models, which depend on it, do not re-run.
 
     Returns:
         As :func:`train_model`, with ``enabled``; only ``enabled`` and ``dataset`` when disabled.
     """
     data = params if isinstance(params, dict) else load_yaml(params)
     out_dir = base_dir(dataset, models_root)
-    if not base_config(data).enabled:
+    base_config(data)  # parsed strictly
+    if not dataset_base_plan(dataset, data)["enabled"]:
         if out_dir.exists():
             shutil.rmtree(out_dir)
         summary = {"enabled": False, "dataset": dataset}
         if os.environ.get("RANK", "0") == "0":
             write_json(out_dir / "run.json", summary)
-        log.info("base of %s: disabled (base.enabled: false); every model trains from scratch", dataset)
+        log.info("base of %s: not trained (base.enabled: false, or no model on the dataset)", dataset)
         return summary
     job = resolve_base_job(dataset, data, data_root)
     summary = _train_job(job, data, out_dir, models_root, track, evaluate, on_step, ctx, checkpoints_root_dir)
