@@ -242,6 +242,8 @@ predict:
   device: auto
   score_threshold: 0.0         # 0 keeps every O2O query (AP needs the low scores too)
   max_samples: null
+  max_num: 50                  # top-k decoding (AP over all elements): highest scores over query x class
+                               # (MapTRv2's NMS-free coder); mAP^C reads the argmax rows (one class per query)
 
 # Evaluation (m3tr/evaluation/config.py: EvaluateConfig): MapTR's Chamfer AP and M3TR's
 # mAP^C per scenario -> metrics/<name>.json (with precision-recall curves).

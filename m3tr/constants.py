@@ -1,4 +1,4 @@
-"""Names shared by every part of m3tr: element classes, map-prior scenarios, splits.
+"""Names shared by every part of m3tr: element classes, map-prior scenarios, splits, decodings.
 
 The order of ``CLASSES`` is the class index used everywhere (labels, model heads,
 evaluation tables).
@@ -49,6 +49,22 @@ EGO_SCENARIOS: tuple[str, ...] = (Scenario.EGO_LANE_MASKED.value, Scenario.EGO_R
 CLASS_SCENARIOS: tuple[str, ...] = tuple(s for s in SCENARIOS if s not in EGO_SCENARIOS)
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+
+
+@unique
+class Decoding(str, Enum):
+    """How a detector's O2O queries become prediction rows (``predictions.decoding``).
+
+    ``argmax``: one row per query, its most probable class (M3TR's mAP^C, the completion).
+    ``topk``: the highest scores over query x class (MapTRv2's NMS-free coder; AP over all
+    elements): a query can give rows of several classes.
+    """
+
+    ARGMAX = "argmax"
+    TOPK = "topk"
+
+
+DECODINGS: tuple[str, ...] = tuple(d.value for d in Decoding)
 
 
 def check_scenarios(names, where: str) -> list[str]:

@@ -36,6 +36,13 @@ Conventions:
   least one instance; ``scenario_samples`` has one row per (sample, scenario) for every
   sample, with ``defined = False`` where the scenario cannot be built (e.g. no ego
   lanelet matched): such pairs are excluded from training and evaluation.
+* ``predictions`` may carry the optional columns ``decoding`` (``argmax``: one row per O2O
+  query, its most probable class; ``topk``: the highest scores over query x class, so one
+  query can give several rows) and ``query`` (the O2O query index of the row); the
+  ``predict`` stage writes both decodings. With ``decoding``, AP over all elements reads
+  the ``topk`` rows and mAP^C and the completion the ``argmax`` rows
+  (:func:`rows_of_decoding`); without it every row serves every metric. Optional columns
+  (:data:`OPTIONAL`) are kept where present and never added.
 * ``bootstrap`` holds one model's bootstrap replicates (``metric`` ``mAP_C`` or ``mAP``,
   ``value`` a fraction, null where the resample has no ground truth); replicate ``b`` of
   every model of a study is computed on the same resampled samples (the ``bootstrap``
@@ -48,9 +55,10 @@ import os
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from m3tr.constants import CLASSES, SCENARIOS, SPLITS
+from m3tr.constants import CLASSES, DECODINGS, SCENARIOS, SPLITS, Decoding
 from m3tr.errors import MissingFileError, SchemaError
 from m3tr.io import atomic_path
 
@@ -164,6 +172,13 @@ COMPLETED_MAP = pa.schema(
     ]
 )
 
+#: Columns a table may carry or not: kept (and cast) where present, never added.
+#: ``predictions.decoding`` is ``argmax`` or ``topk`` (:class:`m3tr.constants.Decoding`),
+#: ``predictions.query`` the O2O query a row came from.
+OPTIONAL: dict[str, pa.Schema] = {
+    "predictions": pa.schema([("decoding", pa.string()), ("query", pa.int32())]),
+}
+
 BOOTSTRAP = pa.schema(
     [
         ("scenario", pa.string()),
@@ -197,8 +212,16 @@ _CATEGORIES: dict[str, tuple[str, ...]] = {
     "source": SOURCES,
     "reason": MASK_SOURCE_REASONS,
     "metric": ("mAP_C", "mAP"),
+    "decoding": DECODINGS,
 }
 _SPLIT_VALUES = SPLITS + ("drop",)
+
+
+def _full_schema(table: pa.Table, name: str) -> pa.Schema:
+    """The schema of table ``name`` plus the optional columns ``table`` has."""
+    schema = TABLES[name]
+    optional = [f for f in OPTIONAL.get(name, pa.schema([])) if f.name in table.column_names]
+    return pa.schema(list(schema) + optional) if optional else schema
 
 
 def _check(table: pa.Table, name: str, where: str) -> pa.Table:
@@ -208,6 +231,7 @@ def _check(table: pa.Table, name: str, where: str) -> pa.Table:
         raise SchemaError(
             f"{where}: {name} table lacks column(s) {missing}; expected {schema.names}"
         )
+    schema = _full_schema(table, name)
     table = table.select(schema.names)
     try:
         table = table.cast(schema)
@@ -218,6 +242,9 @@ def _check(table: pa.Table, name: str, where: str) -> pa.Table:
             _check_values(table, column, allowed, name, where)
     if "split" in schema.names:
         _check_values(table, "split", _SPLIT_VALUES, name, where)
+    for column in OPTIONAL[name].names if name in OPTIONAL else ():
+        if column in table.column_names and table.column(column).null_count:
+            raise SchemaError(f"{where}: {name}.{column} has null values")
     return table
 
 
@@ -266,6 +293,14 @@ def read_table(path: str | os.PathLike, name: str, columns: list[str] | None = N
     if columns is not None:
         table = table.select(columns)
     return table
+
+
+def rows_of_decoding(predictions: pa.Table, decoding: str | Decoding) -> pa.Table:
+    """The rows of a predictions table decoded by ``decoding``; every row where the table has
+    no ``decoding`` column (a user's own predictions serve every metric)."""
+    if "decoding" not in predictions.column_names:
+        return predictions
+    return predictions.filter(pc.equal(predictions.column("decoding"), Decoding(decoding).value))
 
 
 def empty_table(name: str) -> pa.Table:

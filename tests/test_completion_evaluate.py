@@ -127,8 +127,9 @@ def test_completion_runs_the_model_as_the_benchmark_does(world, tmp_path):  # no
     done = complete_log(world["model"], world["log"], world["map"], DropSpec(classes=("centerline",)), progress=False)
     assert done.samples.sample_ids == ids
     for sid, pd in zip(ids, done.predictions):
-        rows = [r for r in bench if r["sample_id"] == sid and not r["from_prior_query"]]
+        rows = [r for r in bench if r["sample_id"] == sid and not r["from_prior_query"] and r["decoding"] == "argmax"]
         assert len(rows) == len(pd.scores) > 0
+        assert len({r["query"] for r in rows}) == len(rows)  # one argmax row per query
         np.testing.assert_allclose([r["score"] for r in rows], pd.scores, atol=1e-6)
         np.testing.assert_allclose(np.array([r["points"] for r in rows]), pd.points, atol=1e-4)
 

@@ -167,13 +167,41 @@ def test_duplicated_rows_are_refused_unless_allowed(tmp_path, capsys):
 def test_rows_differing_in_one_extra_column_are_not_duplicates(tmp_path):
     pred = minimal_pred(tmp_path)
     table = pq.read_table(pred)
-    both = pa.concat_tables([table.append_column("decoding", pa.array(["one"] * 3)),
-                             table.append_column("decoding", pa.array(["two"] * 3))])
+    both = pa.concat_tables([table.append_column("run", pa.array(["one"] * 3)),
+                             table.append_column("run", pa.array(["two"] * 3))])
     path = tmp_path / "modes.parquet"
     pq.write_table(both, path)
     checked = read_predictions(path, dims=3)
-    assert checked.n_duplicates == 0 and "decoding" in checked.table.column_names  # passed through
-    assert first_duplicate(both.drop_columns(["decoding"])) == (3, 0, 3)
+    assert checked.n_duplicates == 0 and "run" in checked.table.column_names  # passed through
+    assert first_duplicate(both.drop_columns(["run"])) == (3, 0, 3)
+
+
+def test_rows_of_the_two_decodings_are_not_duplicates(tmp_path):
+    table = pq.read_table(minimal_pred(tmp_path))
+    both = pa.concat_tables([table.append_column("decoding", pa.array(["argmax"] * 3)),
+                             table.append_column("decoding", pa.array(["topk"] * 3))])
+    both = both.append_column("query", pa.array([0, 1, 2] * 2, pa.int32()))
+    path = tmp_path / "decodings.parquet"
+    pq.write_table(both, path)
+    checked = read_predictions(path, dims=3)
+    assert checked.n_duplicates == 0
+    assert checked.table.column("decoding").to_pylist() == ["argmax"] * 3 + ["topk"] * 3
+    pq.write_table(pa.concat_tables([both, both.slice(0, 1)]), path)
+    with pytest.raises(InputError, match="prediction row 6 repeats row 0"):
+        read_predictions(path, dims=3)
+
+
+@pytest.mark.parametrize(("values", "message"), [
+    (pa.array(["argmax", "best", "topk"]), "row 1: unknown decoding 'best'"),
+    (pa.array(["argmax", None, "topk"]), "row 1: null decoding"),
+    (pa.array([0, 1, 0]), "column 'decoding' has type int64"),
+])
+def test_bad_decoding_values_are_refused(tmp_path, values, message):
+    table = pq.read_table(minimal_pred(tmp_path)).append_column("decoding", values)
+    path = tmp_path / "bad_decoding.parquet"
+    pq.write_table(table, path)
+    with pytest.raises(InputError, match=message):
+        read_predictions(path, dims=3)
 
 
 def test_first_duplicate_compares_points_by_content_and_order():

@@ -265,7 +265,8 @@ def test_outputs_postprocess_and_losses():
     res = model.postprocess(out)
     assert len(res) == 2
     for r in res:
-        assert set(r) == {"scores", "labels", "points", "from_prior_query"}
+        assert set(r) == {"scores", "labels", "points", "from_prior_query", "query"}
+        assert sorted(r["query"].tolist()) == list(range(q))
         assert r["points"].shape == (q, p, 3) and r["scores"].shape == r["labels"].shape == r["from_prior_query"].shape == (q,)
         assert bool((r["scores"][:-1] >= r["scores"][1:]).all())
     assert res[0]["from_prior_query"].sum() == 3

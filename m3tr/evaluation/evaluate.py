@@ -7,6 +7,14 @@ M3TR's **mAP^C** for a scenario counts only what the prior does not already give
 truth = the instances masked in the scenario, predictions = those not produced by prior
 queries. **AP over all elements** uses all ground truth and all predictions.
 
+Decodings (released M3TR, MapTRv2 based): a table with a ``decoding`` column (the
+``predict`` stage writes both) is read per metric: AP over all elements from the ``topk``
+rows (MapTRv2's NMS-free coder, several classes per query), mAP^C from the ``argmax`` rows
+(one class per query, ``output_to_vecs`` of the released AV2 dataset), prior-query rows
+dropped as before. Without the column (a user's own predictions) every row serves both.
+The bootstrap replicates of each metric use that metric's rows, and the per-sample cap
+``max_predictions_per_sample`` applies within each decoding.
+
 Rules for imperfect input (each is tested):
 
 * a prediction whose ``cls`` is not one of :data:`m3tr.constants.CLASSES`, or any element
@@ -34,7 +42,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from numpy.typing import NDArray
 
-from m3tr.constants import CLASSES
+from m3tr.constants import CLASSES, DECODINGS, Decoding
 from m3tr.errors import ConfigError, InputError
 from m3tr.evaluation.ap import (
     PR_RECALL_LEVELS,
@@ -111,6 +119,7 @@ class _Elements:
     offsets: NDArray[np.int64]  # (E + 1,)
     score: NDArray[np.float64] | None = None
     from_prior: NDArray[np.bool_] | None = None
+    decoding: NDArray[np.int64] | None = None  # index into DECODINGS; None: the table has no decoding column
 
     def __len__(self) -> int:
         return len(self.row)
@@ -205,9 +214,10 @@ def _prepare(
             row = int(np.flatnonzero(pc.is_null(prior_col).to_numpy(zero_copy_only=False))[0])
             raise InputError(f"{what} row {_rowname(row, names)}: null from_prior_query")
         from_prior = prior_col.cast(pa.bool_()).to_numpy(zero_copy_only=False).astype(bool)
+        decoding = _decoding_index(table, what, names) if "decoding" in table.column_names else None
         closed = np.zeros(n, dtype=bool)
     else:
-        score = from_prior = None
+        score = from_prior = decoding = None
         closed_col = table.column("closed")
         closed = pc.fill_null(closed_col, False).to_numpy(zero_copy_only=False).astype(bool)
     lengths = np.diff(offsets)
@@ -228,18 +238,44 @@ def _prepare(
         offsets=new_offsets,
         score=None if score is None else score[rows],
         from_prior=None if from_prior is None else from_prior[rows],
+        decoding=None if decoding is None else decoding[rows],
     )
     return elements, n_degenerate
 
 
+def _decoding_index(table: pa.Table, what: str, names=None) -> NDArray[np.int64]:
+    col = table.column("decoding")
+    try:
+        col = col.cast(pa.string())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
+        raise InputError(f"{what}: column 'decoding' is not a string column: {err}") from err
+    idx = pc.index_in(col, value_set=pa.array(DECODINGS))
+    bad = pc.is_null(idx).to_numpy(zero_copy_only=False)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(
+            f"{what} row {_rowname(row, names)}: decoding {col[row].as_py()!r} ({int(bad.sum())} such row(s)); "
+            f"expected one of {list(DECODINGS)}"
+        )
+    return idx.to_numpy(zero_copy_only=False).astype(np.int64)
+
+
+def _decoding_mask(elements: _Elements, decoding: Decoding) -> NDArray[np.bool_]:
+    """Rows of ``elements`` a metric reads: those of ``decoding``, or all without a decoding column."""
+    if elements.decoding is None:
+        return np.ones(len(elements), dtype=bool)
+    return elements.decoding == DECODINGS.index(Decoding(decoding).value)
+
+
 def _cap_per_sample(elements: _Elements, k: int | None) -> NDArray[np.bool_]:
-    """Mask of the top-``k`` predictions of each sample (by score, ties: table order)."""
+    """Mask of the top-``k`` predictions of each sample and decoding (by score, ties: table order)."""
     keep = np.ones(len(elements), dtype=bool)
     if k is None or len(elements) == 0:
         return keep
-    order = np.lexsort((elements.row, -elements.score, elements.sample))
-    sample_sorted = elements.sample[order]
-    start = np.searchsorted(sample_sorted, sample_sorted, side="left")
+    group = elements.sample * len(DECODINGS) + (0 if elements.decoding is None else elements.decoding)
+    order = np.lexsort((elements.row, -elements.score, group))
+    group_sorted = group[order]
+    start = np.searchsorted(group_sorted, group_sorted, side="left")
     rank = np.arange(len(order)) - start
     keep[order] = rank < k
     return keep
@@ -411,7 +447,9 @@ def evaluate_predictions(
         gt: ground-truth table with ``sample_id``, ``cls``, ``points``, ``closed`` (the
             ``instances`` schema); rows of samples outside ``samples`` are ignored.
         pred: prediction table with ``sample_id``, ``cls``, ``score``, ``points``,
-            ``from_prior_query`` (the ``predictions`` schema; ``scenario`` is not read).
+            ``from_prior_query`` (the ``predictions`` schema; ``scenario`` is not read) and
+            optionally ``decoding``: then ``all`` reads the ``topk`` rows and ``completion``
+            the ``argmax`` rows (module docstring).
         params: evaluation parameters.
         samples: the evaluated sample ids; default: the samples of ``gt``.
         gt_in_prior: (len(gt),) bool per ``gt`` row, True where the element is in the
@@ -458,9 +496,14 @@ def evaluate_predictions(
         "degenerate_pred": n_deg_pred,
         "pred_capped": int((~pred_keep).sum()),
     }
+    all_pred = pred_keep & _decoding_mask(pred_el, Decoding.TOPK)
+    argmax_pred = pred_keep & _decoding_mask(pred_el, Decoding.ARGMAX)
+    if pred_el.decoding is not None:
+        counts["pred_topk"] = int(all_pred.sum())
+        counts["pred_argmax"] = int(argmax_pred.sum())
     weights = None if bootstrap is None else bootstrap.columns(samples)
     all_gt = np.ones(len(gt_el), dtype=bool)
-    result_all, curves_all = _subset_ap(gt_el, pred_el, pairs, all_gt, pred_keep, params, weights)
+    result_all, curves_all = _subset_ap(gt_el, pred_el, pairs, all_gt, all_pred, params, weights)
     out = {
         "params": params.to_dict(),
         "counts": counts,
@@ -472,9 +515,9 @@ def evaluate_predictions(
     if gt_in_prior is not None:
         prior = gt_in_prior[gt_rows][gt_el.row]
         masked_gt = ~prior
-        comp_pred = pred_keep & ~pred_el.from_prior
+        comp_pred = argmax_pred & ~pred_el.from_prior
         counts["gt_in_prior"] = int(prior.sum())
-        counts["pred_from_prior_query"] = int((pred_keep & pred_el.from_prior).sum())
+        counts["pred_from_prior_query"] = int((argmax_pred & pred_el.from_prior).sum())
         result_c, curves_c = _subset_ap(gt_el, pred_el, pairs, masked_gt, comp_pred, params, weights)
         out["completion"] = result_c
         out["pr_curves"]["completion"] = curves_c

@@ -8,13 +8,16 @@ the file, the column and the first bad row (rows are numbered from 0 in file ord
   ``ped_crossing`` is closed, every other element open) and ``instance_id`` (needed only to
   join a scenario cache);
 * predictions: ``sample_id``, ``cls``, ``score``, ``points``; ``from_prior_query`` only for
-  mAP^C; ``scenario`` optional;
+  mAP^C; ``scenario`` optional; ``decoding`` optional (strings ``argmax`` / ``topk``: with it,
+  AP over all elements reads the ``topk`` rows and mAP^C the ``argmax`` rows; without it every
+  row serves both) and ``query`` optional (integers, passed through);
 * ``points``: a list of points per row, each ``[x, y]`` or ``[x, y, z]`` (numbers); 3
   coordinates are needed for ``dims = 3``; with 2, z is taken as 0 (unused by ``dims = 2``);
 * no implicit casts: ids and classes must be strings, ``score`` a number (a string column
   is an error), flags (``closed``, ``from_prior_query``) booleans (integers are an error);
 * a prediction row repeating an earlier row in every column (e.g. a table concatenated
-  twice) is an error naming both rows, unless duplicates are allowed;
+  twice) is an error naming both rows, unless duplicates are allowed (rows of different
+  ``decoding`` differ: the same query's element in both decodings is no repeat);
 * other columns are passed through unchanged.
 
 The tables returned have the evaluated columns in the form :mod:`m3tr.evaluation.evaluate`
@@ -33,7 +36,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
-from m3tr.constants import CLASSES, MapClass
+from m3tr.constants import CLASSES, DECODINGS, MapClass
 from m3tr.errors import InputError, MissingFileError
 
 log = logging.getLogger(__name__)
@@ -160,6 +163,21 @@ def _classes(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
         raise InputError(
             f"{path}: {what} row {row}: unknown class {col[row].as_py()!r} ({int(unknown.sum())} such row(s)); "
             f"known classes: {list(CLASSES)}"
+        )
+    return col
+
+
+def _decodings(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
+    col = table.column("decoding")
+    _check_strings(col, "decoding", path)
+    _check_no_nulls(col, "decoding", path, what)
+    col = col.cast(pa.string())
+    unknown = pc.invert(pc.is_in(col, value_set=pa.array(DECODINGS))).to_numpy(zero_copy_only=False)
+    if unknown.any():
+        row = int(np.flatnonzero(unknown)[0])
+        raise InputError(
+            f"{path}: {what} row {row}: unknown decoding {col[row].as_py()!r} ({int(unknown.sum())} such row(s)); "
+            f"expected one of {list(DECODINGS)}"
         )
     return col
 
@@ -403,6 +421,14 @@ def read_predictions(
         _check_strings(table.column("scenario"), "scenario", path)
         _check_no_nulls(table.column("scenario"), "scenario", path, what)
         table = _replace(table, "scenario", table.column("scenario").cast(pa.string()))
+    if "decoding" in table.column_names:
+        table = _replace(table, "decoding", _decodings(table, path, what))
+    if "query" in table.column_names:
+        query = table.column("query")
+        if not pa.types.is_integer(query.type):
+            row, value = _first_value(query)
+            raise InputError(f"{path}: column 'query' has type {query.type} (row {row}: {value!r}); expected integers")
+        _check_no_nulls(query, "query", path, what)
     if "from_prior_query" in table.column_names:
         table = _replace(table, "from_prior_query", _flags(table, "from_prior_query", path, what))
     else:
@@ -420,5 +446,5 @@ def read_predictions(
             )
         n_duplicates = count
         log.warning("%s: %d prediction row(s) repeat an earlier row; evaluated as given (--allow-duplicates)", path, count)
-    first = ["sample_id", "scenario", "cls", "score", "points", "from_prior_query"]
+    first = ["sample_id", "scenario", "cls", "score", "points", "from_prior_query", "decoding", "query"]
     return UserTable(_ordered(table, first), path, n_duplicates)

@@ -2,8 +2,10 @@
 
 ``build_model(cfg)`` wires the injected parts (BEV encoder, query encoder, decoder,
 segmentation head) and returns ``(model, criterion)``; ``model(batch)`` follows the
-model batch contract of the project; ``model.postprocess(outputs)`` turns the O2O
-predictions into per-sample element lists in metres.
+model batch contract of the project; ``model.postprocess(outputs)`` (argmax per query, for
+mAP^C and the completion) and ``model.postprocess_topk(outputs, max_num)`` (top-k over
+query x class, for AP over all elements) turn the O2O predictions into per-sample element
+lists in metres.
 
 With ``point_encoder: none`` the model is MapTRv2; ``A`` + ``o2m_prior: smp`` is MapEX;
 ``C`` + ``mmp`` is M3TR.
@@ -121,12 +123,15 @@ class M3TR(nn.Module):
 
     @torch.no_grad()
     def postprocess(self, outputs: dict) -> list[dict]:
-        """O2O predictions per sample, sorted by descending score.
+        """Argmax decoding: one prediction per O2O query, sorted by descending score.
+
+        The decoding of M3TR's mAP^C (``output_to_vecs`` of the released AV2 dataset) and of
+        the completion: each query keeps only its most probable class.
 
         Returns:
             Per sample ``{"scores" (Q,) float, "labels" (Q,) int64, "points" (Q, P, D) metres
-            (ego frame), "from_prior_query" (Q,) bool}``; a query's score is its highest
-            class probability and its label that class.
+            (ego frame), "from_prior_query" (Q,) bool, "query" (Q,) int64}``; a query's score
+            is its highest class probability, its label that class and ``query`` its O2O slot.
         """
         prob = outputs["pred_logits"].sigmoid()
         scores, labels = prob.max(-1)
@@ -140,9 +145,40 @@ class M3TR(nn.Module):
                     "labels": labels[i, order],
                     "points": points[i, order],
                     "from_prior_query": outputs["is_prior_query"][i, order],
+                    "query": order,
                 }
             )
         return result
+
+    @torch.no_grad()
+    def postprocess_topk(self, outputs: dict, max_num: int) -> list[dict]:
+        """Top-k decoding over query x class scores (MapTRv2's ``MapTRNMSFreeCoder``).
+
+        The ``max_num`` highest sigmoid scores over all (O2O query, class) pairs of a sample
+        are kept, so one query can yield predictions of several classes, each with that
+        query's points. The decoding of AP over all elements in MapTRv2 and M3TR.
+
+        Returns:
+            Per sample the keys of :meth:`postprocess`, each of length
+            ``min(max_num, Q * num_classes)``, sorted by descending score.
+        """
+        if max_num < 1:
+            raise ValueError(f"max_num must be >= 1, got {max_num}")
+        prob = outputs["pred_logits"].sigmoid()
+        b, q, c = prob.shape
+        points = denormalize_points(outputs["pred_points"], self.cfg.pc_range_m)
+        scores, flat = prob.reshape(b, q * c).topk(min(max_num, q * c), dim=-1)
+        queries, labels = flat // c, flat % c
+        return [
+            {
+                "scores": scores[i],
+                "labels": labels[i],
+                "points": points[i, queries[i]],
+                "from_prior_query": outputs["is_prior_query"][i, queries[i]],
+                "query": queries[i],
+            }
+            for i in range(b)
+        ]
 
 
 def set_reference_kernels(model: nn.Module, enabled: bool = True) -> nn.Module:

@@ -191,15 +191,17 @@ def collect_results(params: str | Path | dict, paths: ReportPaths = ReportPaths(
 
 
 def _read_predictions(root: Path, model: str):
+    """A model's prediction rows to draw: the ``argmax`` decoding (one element per query)."""
     import pyarrow as pa
 
-    from m3tr.schema import read_table
+    from m3tr.constants import Decoding
+    from m3tr.schema import read_table, rows_of_decoding
 
     path = root / model
     files = sorted(path.glob("*.parquet")) if path.is_dir() else [p for p in (root / f"{model}.parquet",) if p.is_file()]
     if not files:
         return None
-    return pa.concat_tables([read_table(f, "predictions") for f in files])
+    return pa.concat_tables([rows_of_decoding(read_table(f, "predictions"), Decoding.ARGMAX) for f in files])
 
 
 def _elements(table, score_threshold: float | None = None) -> list[dict[str, Any]]:

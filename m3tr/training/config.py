@@ -142,6 +142,9 @@ class PredictConfig(Checked):
         score_threshold: drop predictions scoring below this (0 keeps all O2O queries,
             which average precision needs).
         max_samples: predict at most this many samples of the split (null: all).
+        max_num: predictions per sample of the ``topk`` decoding (the highest scores over
+            O2O query x class, MapTRv2's ``max_num``: 50 in the released AV2 configs), the
+            rows AP over all elements is computed from.
     """
 
     checkpoint: Literal["best", "last"] = "best"
@@ -149,6 +152,7 @@ class PredictConfig(Checked):
     device: Literal["auto", "cpu", "cuda"] = "auto"
     score_threshold: Annotated[float, Range(ge=0.0, lt=1.0)] = 0.0
     max_samples: Annotated[int | None, Range(ge=1)] = None
+    max_num: Annotated[int, Range(ge=1)] = 50
 
 
 def _where(params: str | Path | dict) -> str:

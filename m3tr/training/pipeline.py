@@ -487,7 +487,7 @@ def predict_model(
     idx = tables.split_samples(split, pcfg.max_samples)
     scen = eval_scenarios(job.spec, tables)
     table = predict(model, tables, idx, scen, job.spec.uses_prior, device, pcfg.batch_size, pcfg.score_threshold,
-                    dataset_kwargs(model_cfg, cache_lidar=False))
+                    pcfg.max_num, dataset_kwargs(model_cfg, cache_lidar=False))
     out = Path(predictions_root) / name / "predictions.parquet"
     write_table(table, out, "predictions")
     log.info("%s: %d predictions for %d samples x %d scenarios -> %s", name, table.num_rows, len(idx), len(scen), out)

@@ -4,6 +4,12 @@ A model with prior queries is run once per defined (sample, scenario) pair, sinc
 prior differs per scenario. A model without prior queries (MapTRv2) gives the same
 output under every scenario: it is run once per sample and its rows are written under
 each scenario defined for the sample, so that every scenario's mAP^C can be computed.
+
+Every output is decoded twice, as in the released M3TR (MapTRv2) code, and both are written
+with their ``decoding``: ``argmax`` (one row per O2O query, its most probable class: the
+rows of mAP^C, ``output_to_vecs`` of the released AV2 dataset) and ``topk`` (the ``max_num``
+highest scores over query x class: the rows of AP over all elements, MapTRv2's
+``MapTRNMSFreeCoder``). ``query`` is the O2O query each row came from.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from numpy.typing import NDArray
 from torch import nn
 from tqdm import tqdm
 
-from m3tr.constants import CLASSES
+from m3tr.constants import CLASSES, Decoding
 from m3tr.schema import POINTS_TYPE, validate
 from m3tr.training.data import MapDataset, MapTables, collate, to_device
 
@@ -35,7 +41,7 @@ def eval_pairs(tables: MapTables, sample_index: NDArray[np.int64], scenarios: It
     return np.asarray(sample_index)[rows], cols[c]
 
 
-def _rows_table(sample_ids, scenarios, cls_idx, scores, points, from_prior) -> pa.Table:
+def _rows_table(sample_ids, scenarios, cls_idx, scores, points, from_prior, decoding, query) -> pa.Table:
     """Build the predictions table from flat arrays; points (N, P, 3) float32."""
     n, p = points.shape[:2]
     flat = pa.array(points.reshape(-1).astype(np.float32), type=pa.float32())
@@ -50,6 +56,8 @@ def _rows_table(sample_ids, scenarios, cls_idx, scores, points, from_prior) -> p
             "score": pa.array(scores.astype(np.float32), type=pa.float32()),
             "points": pts,
             "from_prior_query": pa.array(from_prior.astype(bool), type=pa.bool_()),
+            "decoding": pa.array(decoding, type=pa.string()),
+            "query": pa.array(query.astype(np.int32), type=pa.int32()),
         }
     )
     return validate(table, "predictions")
@@ -65,6 +73,7 @@ def predict(
     device: torch.device | str = "cpu",
     batch_size: int = 4,
     score_threshold: float = 0.0,
+    max_num: int = 50,
     dataset_kwargs: dict | None = None,
     progress: bool = True,
 ) -> pa.Table:
@@ -78,12 +87,14 @@ def predict(
         uses_prior: the model reads the prior (run per pair) or not (run per sample).
         device: device of ``model``.
         batch_size: samples per forward pass.
-        score_threshold: rows with a lower score are dropped.
+        score_threshold: rows with a lower score are dropped (in both decodings).
+        max_num: predictions per sample of the ``topk`` decoding.
         dataset_kwargs: sensor options of :class:`MapDataset` (``lidar``, ``cameras``, ...).
         progress: show a progress bar.
 
     Returns:
-        The ``predictions`` table (O2O queries, ``from_prior_query`` set per row).
+        The ``predictions`` table with ``decoding`` and ``query`` (O2O queries,
+        ``from_prior_query`` set per row): per sample, its ``argmax`` rows, then its ``topk`` rows.
     """
     scenarios = list(scenarios)
     s_idx, k_idx = eval_pairs(tables, sample_index, scenarios)
@@ -105,31 +116,36 @@ def predict(
             targets.setdefault((int(s), k_nop), []).append(tables.scenario_names[k])
     was_training = model.training
     model.eval()
-    parts: dict[str, list] = {"sid": [], "scen": [], "cls": [], "score": [], "pts": [], "prior": []}
+    parts: dict[str, list] = {k: [] for k in ("sid", "scen", "cls", "score", "pts", "prior", "dec", "query")}
     pos = 0
     for batch in tqdm(loader, desc="predict", disable=not progress, leave=False, dynamic_ncols=True):
         outputs = model(to_device(batch, device))
-        for det in model.postprocess(outputs):
+        decoded = zip(model.postprocess(outputs), model.postprocess_topk(outputs, max_num))
+        for per_decoding in decoded:
             key = (int(run_s[pos]), int(run_k[pos]))
             pos += 1
-            scores = det["scores"].float().cpu().numpy()
-            keep = scores >= score_threshold
-            pts = det["points"].float().cpu().numpy()[keep]
-            if pts.shape[-1] == 2:
-                pts = np.concatenate([pts, np.zeros(pts.shape[:-1] + (1,), dtype=pts.dtype)], axis=-1)
-            labels = det["labels"].cpu().numpy()[keep]
-            prior = det["from_prior_query"].cpu().numpy()[keep]
-            for scen in targets[key]:
-                parts["sid"].extend([tables.sample_ids[key[0]]] * int(keep.sum()))
-                parts["scen"].extend([scen] * int(keep.sum()))
-                parts["cls"].append(labels)
-                parts["score"].append(scores[keep])
-                parts["pts"].append(pts)
-                parts["prior"].append(prior)
+            for decoding, det in zip((Decoding.ARGMAX.value, Decoding.TOPK.value), per_decoding):
+                scores = det["scores"].float().cpu().numpy()
+                keep = scores >= score_threshold
+                n = int(keep.sum())
+                pts = det["points"].float().cpu().numpy()[keep]
+                if pts.shape[-1] == 2:
+                    pts = np.concatenate([pts, np.zeros(pts.shape[:-1] + (1,), dtype=pts.dtype)], axis=-1)
+                fields = {"cls": det["labels"], "prior": det["from_prior_query"], "query": det["query"]}
+                fields = {k: v.cpu().numpy()[keep] for k, v in fields.items()}
+                for scen in targets[key]:
+                    parts["sid"].extend([tables.sample_ids[key[0]]] * n)
+                    parts["scen"].extend([scen] * n)
+                    parts["dec"].extend([decoding] * n)
+                    parts["score"].append(scores[keep])
+                    parts["pts"].append(pts)
+                    for k, v in fields.items():
+                        parts[k].append(v)
     model.train(was_training)
     p = tables.num_points
     cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dtype=dt)  # noqa: E731
     return _rows_table(
         parts["sid"], parts["scen"], cat(parts["cls"], (0,), np.int64), cat(parts["score"], (0,), np.float32),
-        cat(parts["pts"], (0, p, 3), np.float32), cat(parts["prior"], (0,), bool),
+        cat(parts["pts"], (0, p, 3), np.float32), cat(parts["prior"], (0,), bool), parts["dec"],
+        cat(parts["query"], (0,), np.int64),
     )
