@@ -44,6 +44,32 @@ def resample_polyline(points: NDArrayFloat, num: int, closed: bool = False) -> N
     return np.stack([np.interp(s, cum, pts[:, d]) for d in range(pts.shape[1])], axis=1)
 
 
+def canonical_ring(points: NDArrayFloat) -> NDArrayFloat:
+    """A polygon's vertices in a canonical order: no repeated closing vertex, counter-clockwise
+    in the xy plane, starting at the lexicographically smallest ``(x, y)`` vertex.
+
+    Resampled with ``closed=True``, every vertex order and start of the same polygon then
+    gives the same points, so a closed element's target does not depend on how its source
+    map listed the ring.
+
+    Args:
+        points: (N, D) vertices, D >= 2.
+
+    Returns:
+        (N', D) with N' = N, or N - 1 where the input repeated its first vertex.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) > 1 and np.allclose(pts[0], pts[-1]):
+        pts = pts[:-1]
+    if len(pts) < 3:
+        return pts
+    x, y = pts[:, 0], pts[:, 1]
+    if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) < 0.0:  # twice the signed area
+        pts = pts[::-1]
+    start = int(np.lexsort((pts[:, 1], pts[:, 0]))[0])
+    return np.roll(pts, -start, axis=0)
+
+
 def polyline_length(points: NDArrayFloat, closed: bool = False) -> float:
     """Arc length of a polyline (with its closing edge when ``closed``)."""
     pts = np.asarray(points, dtype=np.float64)

@@ -12,7 +12,9 @@ weights; the auxiliary decoder layers reuse the same code with a ``_d{i}`` suffi
 * ``loss_pts``: L1 on the [0, 1]-normalised points against the matched GT in the order
   chosen by the matcher, summed over the ``P x D`` coordinates, per matched element;
 * ``loss_dir``: ``1 - cos`` between consecutive-point directions (x, y, metres) of
-  prediction and GT, summed over the ``P - 1`` edges, per matched element;
+  prediction and GT, summed over the ``P - 1`` edges of a polyline and the ``P`` edges of a
+  polygon (its closing edge included: MapTRv2's polygons repeat their first point, so its
+  ``P - 1`` edges include the closing one; ours are ``P`` distinct points), per matched element;
 * ``loss_seg``: BCE-with-logits (positive weight 4) of the auxiliary BEV segmentation
   against the GT elements rasterised into the BEV grid (``seg_thickness_px`` cells wide),
   one channel per class or, as MapTRv2's ``seg_classes=1``, one channel for all;
@@ -115,6 +117,25 @@ def rasterize_elements(
     return out.view(b, num_classes, h, w)
 
 
+def direction_loss(pred_m: torch.Tensor, gt_m: torch.Tensor, closed: torch.Tensor) -> torch.Tensor:
+    """``1 - cos`` between the edge directions of matched predictions and GT, per element.
+
+    Args:
+        pred_m, gt_m: ``(N, P, 2)`` points in metres, GT in its matched order.
+        closed: ``(N,)`` bool: the element is a polygon of P distinct points, whose closing
+            edge (point P-1 -> point 0) is one of its P edges; an open element has P - 1.
+
+    Returns:
+        ``(N,)`` summed over the element's edges.
+    """
+    pred_e = torch.roll(pred_m, -1, dims=1) - pred_m  # edge k: point k -> k+1 (the last: closing edge)
+    gt_e = torch.roll(gt_m, -1, dims=1) - gt_m
+    cos = F.cosine_similarity(pred_e, gt_e, dim=-1, eps=1e-6)
+    edge = torch.ones_like(cos, dtype=torch.bool)
+    edge[:, -1] = closed
+    return ((1.0 - cos) * edge).sum(-1)
+
+
 class SetCriterion(nn.Module):
     """Matches predictions to the GT and computes the weighted MapTRv2 losses.
 
@@ -166,7 +187,7 @@ class SetCriterion(nn.Module):
             lab = lab.to(device).long()
             orders, valid = equivalent_orders(pts_n, closed.to(device), lab)
             prior = prior_gt_index[i].to(device) if prior_gt_index is not None else torch.zeros(0, dtype=torch.long, device=device)
-            out.append(Targets(labels=lab, orders=orders, valid=valid, prior_gt=prior))
+            out.append(Targets(labels=lab, orders=orders, valid=valid, prior_gt=prior, closed=closed.to(device).bool()))
         return out
 
     # -- losses: each returns a dict of named tensors ----------------------------------
@@ -188,8 +209,10 @@ class SetCriterion(nn.Module):
         l1 = F.l1_loss(pred, gt, reduction="sum") / num_pos
         pred_m = denormalize_points(pred[..., :2], self.pc_range)
         gt_m = denormalize_points(gt[..., :2], self.pc_range)
-        cos = F.cosine_similarity(pred_m[:, 1:] - pred_m[:, :-1], gt_m[:, 1:] - gt_m[:, :-1], dim=-1, eps=1e-6)
-        return {"loss_pts": l1, "loss_dir": (1.0 - cos).sum() / num_pos}
+        closed = torch.cat([t.closed[m.gt] if t.closed is not None else torch.zeros(len(m.gt), dtype=torch.bool,
+                                                                                     device=pred.device)
+                            for t, m in zip(targets, matches)])
+        return {"loss_pts": l1, "loss_dir": direction_loss(pred_m, gt_m, closed).sum() / num_pos}
 
     def loss_seg(self, seg_logits: torch.Tensor, batch: dict, extent_m) -> dict:
         labels = batch["gt_labels"]

@@ -80,12 +80,15 @@ class Targets:
         orders: ``(M, K, P, D)`` equivalent orders of the normalised points (K = 2P).
         valid: ``(M, K)`` bool.
         prior_gt: ``(n,)`` int64 GT rows carried by prior queries (O2O slot ``j`` -> row ``prior_gt[j]``).
+        closed: ``(M,)`` bool polygons (``None``: all open); their closing edge (last -> first
+            point) is an edge of the direction loss.
     """
 
     labels: torch.Tensor
     orders: torch.Tensor
     valid: torch.Tensor
     prior_gt: torch.Tensor
+    closed: torch.Tensor | None = None
 
 
 @dataclass

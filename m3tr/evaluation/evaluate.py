@@ -7,6 +7,13 @@ M3TR's **mAP^C** for a scenario counts only what the prior does not already give
 truth = the instances masked in the scenario, predictions = those not produced by prior
 queries. **AP over all elements** uses all ground truth and all predictions.
 
+Closed rings: a ground-truth row is a polygon where ``closed`` says so (crossings always
+are); a prediction is one where the prediction table's optional ``closed`` column says so,
+else when it is a ``ped_crossing``. A polygon is resampled with its closing edge, and a
+repeated closing point is ignored, so a ring written as P distinct points (the project's
+targets and detector) and one repeating its first point (MapTR's convention) are the same
+element.
+
 Decodings (released M3TR, MapTRv2 based): a table with a ``decoding`` column (the
 ``predict`` stage writes both) is read per metric: AP over all elements from the ``topk``
 rows (MapTRv2's NMS-free coder, several classes per query), mAP^C from the ``argmax`` rows
@@ -42,7 +49,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from numpy.typing import NDArray
 
-from m3tr.constants import CLASSES, DECODINGS, Decoding
+from m3tr.constants import CLASS_INDEX, CLASSES, DECODINGS, Decoding, MapClass
 from m3tr.errors import ConfigError, InputError
 from m3tr.evaluation.ap import (
     PR_RECALL_LEVELS,
@@ -199,7 +206,6 @@ def _prepare(
             f"samples ({int(unknown.sum())} such row(s))"
         )
     sample = sidx.to_numpy(zero_copy_only=False).astype(np.int64)
-    n = len(table)
     if is_pred:
         score_col = table.column("score")
         if score_col.null_count:
@@ -215,7 +221,7 @@ def _prepare(
             raise InputError(f"{what} row {_rowname(row, names)}: null from_prior_query")
         from_prior = prior_col.cast(pa.bool_()).to_numpy(zero_copy_only=False).astype(bool)
         decoding = _decoding_index(table, what, names) if "decoding" in table.column_names else None
-        closed = np.zeros(n, dtype=bool)
+        closed = _pred_closed(table, cls)
     else:
         score = from_prior = decoding = None
         closed_col = table.column("closed")
@@ -241,6 +247,14 @@ def _prepare(
         decoding=None if decoding is None else decoding[rows],
     )
     return elements, n_degenerate
+
+
+def _pred_closed(table: pa.Table, cls: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Which predictions are closed rings: the ``closed`` column where the table has one,
+    else every ``ped_crossing`` (their ground truth always is a closed polygon)."""
+    if "closed" in table.column_names:
+        return pc.fill_null(table.column("closed"), False).to_numpy(zero_copy_only=False).astype(bool)
+    return cls == CLASS_INDEX[MapClass.PED_CROSSING.value]
 
 
 def _decoding_index(table: pa.Table, what: str, names=None) -> NDArray[np.int64]:

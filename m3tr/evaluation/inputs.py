@@ -10,7 +10,8 @@ the file, the column and the first bad row (rows are numbered from 0 in file ord
 * predictions: ``sample_id``, ``cls``, ``score``, ``points``; ``from_prior_query`` only for
   mAP^C; ``scenario`` optional; ``decoding`` optional (strings ``argmax`` / ``topk``: with it,
   AP over all elements reads the ``topk`` rows and mAP^C the ``argmax`` rows; without it every
-  row serves both) and ``query`` optional (integers, passed through);
+  row serves both), ``query`` optional (integers, passed through) and ``closed`` optional
+  (booleans; default: a ``ped_crossing`` is a closed ring, every other element open);
 * ``points``: a list of points per row, each ``[x, y]`` or ``[x, y, z]`` (numbers); 3
   coordinates are needed for ``dims = 3``; with 2, z is taken as 0 (unused by ``dims = 2``);
 * no implicit casts: ids and classes must be strings, ``score`` a number (a string column
@@ -423,6 +424,8 @@ def read_predictions(
         table = _replace(table, "scenario", table.column("scenario").cast(pa.string()))
     if "decoding" in table.column_names:
         table = _replace(table, "decoding", _decodings(table, path, what))
+    if "closed" in table.column_names:
+        table = _replace(table, "closed", _flags(table, "closed", path, what))
     if "query" in table.column_names:
         query = table.column("query")
         if not pa.types.is_integer(query.type):

@@ -41,7 +41,11 @@ class GenerateConfig(Checked):
         lanes_per_direction: (min, max) lanes per driving direction.
         lane_width_m: (min, max) lane width; each road draws one width.
         segment_length_m: target length of a lane segment between junctions.
-        crossing_probability: chance of a pedestrian crossing at a junction approach.
+        crossing_probability: chance of a pedestrian crossing at a junction approach
+            (1: a crossing on every leg of every junction of three or more roads).
+        midblock_crossing_probability: chance of a mid-block crossing in each slot of
+            ``midblock_crossing_spacing_m`` along a road between its junction approaches.
+        midblock_crossing_spacing_m: length of those slots (at most one crossing each).
         edge_line_probability: chance that a road has painted SOLID_WHITE edge lines
             (otherwise its edge mark type is NONE and only the kerb marks it).
         double_yellow_probability: chance that a two-way road's centre line is
@@ -85,7 +89,9 @@ class GenerateConfig(Checked):
     lanes_per_direction: Annotated[tuple[int, int], Range(ge=1, le=4), Ascending(strict=False)] = (1, 3)
     lane_width_m: Annotated[tuple[float, float], Range(ge=2.0, le=6.0), Ascending(strict=False)] = (2.8, 3.9)
     segment_length_m: Annotated[float, Range(ge=5.0)] = 30.0
-    crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.6
+    crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 1.0
+    midblock_crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.5
+    midblock_crossing_spacing_m: Annotated[float, Range(ge=10.0)] = 30.0
     edge_line_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.6
     double_yellow_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.5
     logs_per_city: Annotated[int, Range(ge=1)] = 16

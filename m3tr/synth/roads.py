@@ -5,7 +5,11 @@ A city is a jittered grid of junctions; some grid roads are removed (4-way junct
 a shoulder between the outer lane boundary and the kerb, and is cut into lane segments of
 about ``segment_length_m``. Junctions get connector lanes for straight, left and right
 movements (``is_intersection = True``, mark type ``NONE``), a drivable-area polygon with
-rounded kerb corners and, at some approaches, pedestrian crossings and stop lines.
+rounded kerb corners and, at some approaches, pedestrian crossings and stop lines. Some
+roads also get a mid-block crossing. Crossing rates (``crossing_probability`` per junction
+approach, ``midblock_crossing_probability`` per ``midblock_crossing_spacing_m`` of road)
+are set so that crossings have about the share of map elements they have on real AV2 maps
+(docs/benchmark.md, *Pedestrian crossings*).
 
 Lane-mark semantics follow Argoverse 2: ``DASHED_WHITE`` between same-direction lanes,
 ``SOLID_WHITE`` between same-direction lanes on the approach to a junction and on painted
@@ -48,6 +52,8 @@ CROSSWALK_GAP_M = 0.6
 STOP_LINE_WIDTH_M = 0.4
 APPROACH_LENGTH_M = 18.0
 CORNER_RADIUS_M = 5.0
+#: mid-block crossings keep this far from a road's ends (its junction crossings and stop lines).
+MIDBLOCK_CLEARANCE_M = 10.0
 
 #: city codes, one per city index (AV2 uses three-letter codes such as PIT, MIA).
 CITY_CODES: tuple[str, ...] = tuple(f"S{chr(ord('A') + i)}{chr(ord('Z') - i)}" for i in range(26))
@@ -409,10 +415,11 @@ def _setbacks(ends_at: dict[int, list[_End]]) -> dict[tuple[int, bool], float]:
     return setback
 
 
-def _build_road(road: _Road, setback: dict[tuple[int, bool], float], cfg: GenerateConfig, ids: _Ids,
-                lanes: dict[int, LaneSegment], paint: list[Paint], drivable: dict[int, DrivableArea],
-                area_ids: _Ids) -> None:
-    """A road between its setbacks: its lane segments and paint, and its drivable area.
+def _build_road(road: _Road, setback: dict[tuple[int, bool], float], cfg: GenerateConfig, rng: np.random.Generator,
+                ids: _Ids, cross_ids: _Ids, lanes: dict[int, LaneSegment], paint: list[Paint],
+                crossings: dict[int, PedCrossing], drivable: dict[int, DrivableArea], area_ids: _Ids) -> None:
+    """A road between its setbacks: its lane segments and paint, its mid-block crossings
+    and its drivable area.
 
     Raises:
         ConfigError: the blocks are too short for the road's lanes (naming ``generate.block_size_m``).
@@ -429,6 +436,7 @@ def _build_road(road: _Road, setback: dict[tuple[int, bool], float], cfg: Genera
     pts = np.concatenate([full.at(np.array([s0]), 0.0), full.points[keep], full.at(np.array([s1]), 0.0)])
     road.ref = _RefLine(pts, straight=not road.curved)
     _build_road_lanes(road, cfg, ids, lanes, paint)
+    _midblock_crossings(road, cfg, rng, cross_ids, paint, crossings)
     da = _stroke(road.ref.at(road.ref.stations(0.0, road.ref.length, 3.0), road.left_ext + road.shoulder),
                  road.ref.at(road.ref.stations(0.0, road.ref.length, 3.0), -road.right_ext - road.shoulder))
     drivable[area_ids()] = DrivableArea(area_ids.next, da)
@@ -459,8 +467,9 @@ def generate_city(cfg: GenerateConfig, index: int, rng: np.random.Generator) -> 
     drivable: dict[int, DrivableArea] = {}
     cross_ids = _Ids((index + 1) * 10_000_000 + 5_000_000)
     area_ids = _Ids((index + 1) * 10_000_000 + 8_000_000)
+    midblock_rng = np.random.default_rng(rng.integers(2**63))
     for road in roads:
-        _build_road(road, setback, cfg, ids, lanes, paint, drivable, area_ids)
+        _build_road(road, setback, cfg, midblock_rng, ids, cross_ids, lanes, paint, crossings, drivable, area_ids)
     for node, ends in ends_at.items():
         _build_junction(node, ends, nodes, cfg, rng, ids, cross_ids, lanes, paint, crossings, drivable, area_ids)
 
@@ -697,24 +706,13 @@ def _approach_paint(e: _End, cfg: GenerateConfig, rng: np.random.Generator, cros
     """On a road's approach to a junction: a pedestrian crossing (``cfg.crossing_probability``)
     with its bars, and the stop line across the incoming lanes (behind the crossing)."""
     road, ref = e.road, e.road.ref
-    left = road.left_ext + road.shoulder
-    right = road.right_ext + road.shoulder
     depth = float(rng.uniform(3.0, 4.5))
     has_crossing = rng.random() < cfg.crossing_probability
     sign = 1.0 if e.at_start else -1.0
     base = 0.0 if e.at_start else ref.length
     gap = 1.0
     if has_crossing:
-        s_near, s_far = base + sign * gap, base + sign * (gap + depth)
-        e1 = ref.at(np.array([s_near, s_near]), np.array([-right, left]))
-        e2 = ref.at(np.array([s_far, s_far]), np.array([-right, left]))
-        cid = cross_ids()
-        crossings[cid] = PedCrossing(cid, e1, e2)
-        d = -right + 0.3
-        while d + CROSSWALK_BAR_M < left - 0.3:
-            s = np.array([min(s_near, s_far), max(s_near, s_far)])
-            paint.append(Paint(_stroke(ref.at(s, d + CROSSWALK_BAR_M), ref.at(s, d)), "white"))
-            d += CROSSWALK_BAR_M + CROSSWALK_GAP_M
+        _add_crossing(road, base + sign * gap, base + sign * (gap + depth), cross_ids, paint, crossings)
         stop_at = base + sign * (gap + depth + 1.0 + STOP_LINE_WIDTH_M / 2)
     else:
         stop_at = base + sign * (gap + STOP_LINE_WIDTH_M / 2)
@@ -727,6 +725,43 @@ def _approach_paint(e: _End, cfg: GenerateConfig, rng: np.random.Generator, cros
             d0, d1 = top - road.nf * road.width, top
         s = np.array([stop_at - STOP_LINE_WIDTH_M / 2, stop_at + STOP_LINE_WIDTH_M / 2])
         paint.append(Paint(_stroke(ref.at(s, np.full(2, d1)), ref.at(s, np.full(2, d0))), "white"))
+
+
+def _midblock_crossings(road: _Road, cfg: GenerateConfig, rng: np.random.Generator, cross_ids: _Ids,
+                        paint: list[Paint], crossings: dict[int, PedCrossing]) -> None:
+    """Mid-block crossings of a road: its length between the approach zones (the junction
+    crossing and stop line at either end) is cut into slots of about
+    ``cfg.midblock_crossing_spacing_m``; each slot gets a crossing with probability
+    ``cfg.midblock_crossing_probability``, at a random station of its middle half."""
+    lo, hi = MIDBLOCK_CLEARANCE_M, road.ref.length - MIDBLOCK_CLEARANCE_M
+    n_slots = int((hi - lo) // cfg.midblock_crossing_spacing_m)
+    if n_slots < 1:
+        return
+    width = (hi - lo) / n_slots
+    for k in range(n_slots):
+        if rng.random() >= cfg.midblock_crossing_probability:
+            continue
+        depth = float(rng.uniform(3.0, 4.5))
+        s_near = lo + width * (k + float(rng.uniform(0.25, 0.75))) - depth / 2
+        _add_crossing(road, s_near, s_near + depth, cross_ids, paint, crossings)
+
+
+def _add_crossing(road: _Road, s_near: float, s_far: float, cross_ids: _Ids, paint: list[Paint],
+                  crossings: dict[int, PedCrossing]) -> None:
+    """A pedestrian crossing across the whole road (kerb to kerb) between stations ``s_near``
+    and ``s_far`` of its reference line, with its zebra bars."""
+    ref = road.ref
+    left = road.left_ext + road.shoulder
+    right = road.right_ext + road.shoulder
+    e1 = ref.at(np.array([s_near, s_near]), np.array([-right, left]))
+    e2 = ref.at(np.array([s_far, s_far]), np.array([-right, left]))
+    cid = cross_ids()
+    crossings[cid] = PedCrossing(cid, e1, e2)
+    d = -right + 0.3
+    s = np.array([min(s_near, s_far), max(s_near, s_far)])
+    while d + CROSSWALK_BAR_M < left - 0.3:
+        paint.append(Paint(_stroke(ref.at(s, d + CROSSWALK_BAR_M), ref.at(s, d)), "white"))
+        d += CROSSWALK_BAR_M + CROSSWALK_GAP_M
 
 
 def _unit(v: NDArrayFloat) -> NDArrayFloat:

@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from m3tr.constants import CLASS_INDEX, SCENARIOS
 from m3tr.datasets.sensors import SensorFiles
 from m3tr.errors import InputError
-from m3tr.geometry import resample_polyline
+from m3tr.geometry import canonical_ring, resample_polyline
 from m3tr.schema import read_table
 
 log = logging.getLogger(__name__)
@@ -142,6 +142,8 @@ class MapTables:
             if len(pts) == 0:
                 raise InputError(f"{path}: instance {int(instance_ids[src])} of sample "
                                  f"{self.sample_ids[sample_idx[src]]!r} has no points")
+            if closed[src]:  # P distinct points around the ring from a canonical start
+                pts = canonical_ring(pts)
             out[row] = resample_polyline(pts, self.num_points, closed=bool(closed[src]))
         self.points = out
         self.labels = np.asarray([CLASS_INDEX[classes[i]] for i in order], dtype=np.int64)
