@@ -31,8 +31,8 @@ generate:
   lane_width_m: [2.8, 3.9]
   segment_length_m: 30.0
   crossing_probability: 1.0      # pedestrian crossing per junction approach (1: every leg of a junction)
-  midblock_crossing_probability: 0.5   # mid-block crossing per slot of road between junction approaches
-  midblock_crossing_spacing_m: 30.0    # slot length (at most one mid-block crossing each)
+  midblock_crossing_probability: 0.8   # mid-block crossing per slot of road between junction approaches
+  midblock_crossing_spacing_m: 12.0    # slot length (at most one mid-block crossing each)
   edge_line_probability: 0.6     # painted SOLID_WHITE road edges (else NONE: kerb only)
   double_yellow_probability: 0.5
   logs_per_city: 16

@@ -90,8 +90,8 @@ class GenerateConfig(Checked):
     lane_width_m: Annotated[tuple[float, float], Range(ge=2.0, le=6.0), Ascending(strict=False)] = (2.8, 3.9)
     segment_length_m: Annotated[float, Range(ge=5.0)] = 30.0
     crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 1.0
-    midblock_crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.5
-    midblock_crossing_spacing_m: Annotated[float, Range(ge=10.0)] = 30.0
+    midblock_crossing_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.8
+    midblock_crossing_spacing_m: Annotated[float, Range(ge=10.0)] = 12.0
     edge_line_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.6
     double_yellow_probability: Annotated[float, Range(ge=0.0, le=1.0)] = 0.5
     logs_per_city: Annotated[int, Range(ge=1)] = 16
