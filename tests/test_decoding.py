@@ -159,3 +159,13 @@ def test_predictions_table_round_trips_its_schema_with_the_optional_columns(tmp_
     nulls = table.set_column(table.column_names.index("query"), "query", pa.array([None] * len(table), pa.int32()))
     with pytest.raises(SchemaError, match="predictions.query has null values"):
         validate(nulls, "predictions")
+
+
+def test_qualitative_figures_draw_the_argmax_rows(tmp_path):
+    from m3tr.reports.report import _read_predictions
+
+    model = _model()
+    outputs, _ = _outputs(model)
+    write_table(_table(model, outputs, max_num=2 * Q), tmp_path / "gen" / "predictions.parquet", "predictions")
+    drawn = _read_predictions(tmp_path, "gen")
+    assert set(drawn.column("decoding").to_pylist()) == {"argmax"} and drawn.num_rows == Q

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from m3tr.config import ConfigError
+from m3tr.constants import CLASSES
 from m3tr.study import Method, load_models, model_spec
 from m3tr.training import pipeline
 from m3tr.training.config import TrainConfig, model_section, train_config
@@ -306,8 +307,15 @@ def test_predict_writes_every_eval_scenario(world, tmp_path):
     for name in ("maptrv2", "m3tr_expert"):
         pipeline.train_model(name, params, root / "data", tmp_path / "models", track=False)
         path = pipeline.predict_model(name, params, root / "data", tmp_path / "models", tmp_path / "pred")
-        table = pq.read_table(path).to_pandas()
+        full = pq.read_table(path).to_pandas()
         q = params["model"]["num_queries"]
+        # both decodings: one argmax row per query, max_num top-k rows over query x class
+        top = full[full.decoding == "topk"]
+        assert (top.groupby(["sample_id", "scenario"]).size() == min(50, q * len(CLASSES))).all()
+        assert set(full.decoding) == {"argmax", "topk"}
+        table = full[full.decoding == "argmax"]
+        for _, rows in table.groupby(["sample_id", "scenario"]):
+            assert sorted(rows["query"]) == list(range(q))
         if name == "maptrv2":  # no prior: one run per sample, written under every defined scenario
             counts = table.groupby(["sample_id", "scenario"]).size()
             assert set(counts.index) == {(s, c) for s in ("s4", "s5") for c in SCENARIOS} and (counts == q).all()
