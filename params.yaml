@@ -206,9 +206,9 @@ model:
 # Multi-GPU: torchrun --nproc_per_node N stages/train.py --model NAME.
 # The default budget is each model's fine-tune from its dataset's shared base (base: below):
 # epochs over the base training samples in the paper's ratios (experts and MapTRv2 24, the AV2
-# generalist 54, the nuScenes generalist 224 vs 110 for experts): 4 epochs of 50 optimizer steps
-# for experts and MapTRv2 (200 steps), 9 for the AV2 generalist and the naive generalist
-# (450 steps; 54/24 = 2.25), 8 for the nuScenes generalist (400 steps; 224/110 = 2.04), their
+# generalist 54, the nuScenes generalist 224 vs 110 for experts): 4 epochs of 75 optimizer steps
+# for experts and MapTRv2 (300 steps), 9 for the AV2 generalist and the naive generalist
+# (675 steps; 54/24 = 2.25), 8 for the nuScenes generalist (600 steps; 224/110 = 2.04), their
 # models: overrides. The paper profile (profiles/paper.yaml) trains from scratch, whole epochs.
 train:
   epochs: 4
@@ -235,7 +235,7 @@ train:
   log_every_steps: 1
   val_every_epochs: 4          # and always after the last epoch: experts validate once, the generalists 3 times
   val_max_samples: 40          # validation subset (null: the whole val split); evaluate@ uses all
-  max_steps_per_epoch: 50      # null: the whole epoch (epoch_over; 672 steps at batch 2 on the default world)
+  max_steps_per_epoch: 75      # null: the whole epoch (epoch_over; 672 steps at batch 2 on the default world)
   max_train_samples: null
   best_metric: mAP_C           # mAP_C | mAP (mean over the model's eval scenarios)
 
@@ -248,11 +248,11 @@ train:
 base:
   enabled: true
   checkpoint: last             # last | best: the base's weights the models start from
-  train:                       # overrides of train: for the base: 4 x 500 = 2,000 optimizer steps
-    epochs: 4
+  train:                       # overrides of train: for the base: 5 x 500 = 2,500 optimizer steps
+    epochs: 5
     max_steps_per_epoch: 500
     warmup_steps: 100
-    val_every_epochs: 4        # one validation, at the end
+    val_every_epochs: 5        # one validation, at the end
 
 # Prediction of the evaluated split, evaluate.split (m3tr/training/config.py: PredictConfig):
 # predictions/<name>/predictions.parquet, every eval scenario of the model.

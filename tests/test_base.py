@@ -152,7 +152,7 @@ def test_default_base_section_and_the_base_plan_files(tmp_path):
     assert planned_base("nuscenes", only_av2, tmp_path / "one" / "base" / "nuscenes.json") == {"enabled": False}
     assert planned_base("av2", only_av2, tmp_path / "one" / "base" / "av2.json")["enabled"]
     other = copy.deepcopy(params)
-    other["base"]["train"]["epochs"] = 5
+    other["base"]["train"]["epochs"] = 6
     with pytest.raises(ConfigError, match="run dvc repro check"):
         planned_base("av2", other, tmp_path / "plan" / "base" / "av2.json")
 
@@ -164,14 +164,14 @@ def test_default_budgets_keep_the_papers_ratios():
     plan = load_plan(load_yaml(PARAMS))
     by = {(m.dataset, m.regime): m for m in plan.models.values()}
     expert = {m.steps for m in plan.models.values() if m.regime in ("expert", "no_prior")}
-    assert expert == {200}
+    assert expert == {300}
     for m in plan.models.values():  # epochs over the base data, every model from its dataset's base
-        assert m.budget["epoch_over"] == "samples" and m.base["enabled"] and m.base_steps == 2000
-    assert by["av2", "generalist"].steps / 200 == 54 / 24
+        assert m.budget["epoch_over"] == "samples" and m.base["enabled"] and m.base_steps == 2500
+    assert by["av2", "generalist"].steps / 300 == 54 / 24
     assert by["av2", "generalist_naive"].steps == by["av2", "generalist"].steps
-    assert abs(by["nuscenes", "generalist"].steps / 200 - 224 / 110) < 0.05
+    assert abs(by["nuscenes", "generalist"].steps / 300 - 224 / 110) < 0.05
     note = training_note(plan.models.values())
-    assert note.startswith("Training: fine-tuned 200/400/450 steps from a shared prior-free base of 2,000 steps")
+    assert note.startswith("Training: fine-tuned 300/600/675 steps from a shared prior-free base of 2,500 steps")
 
 
 def test_the_paper_profile_trains_from_scratch():
