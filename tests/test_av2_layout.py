@@ -297,3 +297,16 @@ def test_plot_vector_elements_draws_one_line_per_element():
     assert np.allclose(lines[1].get_xdata(), -2.0) and np.allclose(lines[1].get_ydata(), np.linspace(0, 10, 5))
     assert [line.get_label() for line in lines] == ["divider_dashed", "boundary"]
     plt.close(fig)
+
+
+def test_crossings_are_a_real_av2_share_of_the_instances(generated):
+    """The world's crossing rate: on the real AV2 log crossings are about a fifth of the
+    instances; a world with crossings at a few junction legs only (2-3 %) starved the class
+    in training, so that the models never learned it."""
+    from m3tr.datasets.config import LabelsConfig
+    from m3tr.datasets.labels import convert_av2
+
+    root, _, _ = generated
+    cls = convert_av2(root, LabelsConfig(), progress=False).instances.column("cls").to_pylist()
+    share = cls.count("ped_crossing") / len(cls)
+    assert share >= 0.10, f"crossings are {share:.1%} of {len(cls)} synthetic instances"
