@@ -70,6 +70,18 @@ def canonical_ring(points: NDArrayFloat) -> NDArrayFloat:
     return np.roll(pts, -start, axis=0)
 
 
+def element_points(points: NDArrayFloat, num_points: int, point_dims: int, closed: bool) -> NDArrayFloat:
+    """A map element as the model sees it: its first ``point_dims`` coordinates, a closed ring
+    from its canonical start (:func:`canonical_ring`), resampled to ``num_points`` points by arc
+    length. The training targets, the benchmark's prior queries and ``m3tr complete``'s prior
+    queries all come from here, so they agree.
+    """
+    pts = np.asarray(points, dtype=np.float64)[:, :point_dims]
+    if closed:
+        pts = canonical_ring(pts)
+    return resample_polyline(pts, num_points, closed=closed)
+
+
 def polyline_length(points: NDArrayFloat, closed: bool = False) -> float:
     """Arc length of a polyline (with its closing edge when ``closed``)."""
     pts = np.asarray(points, dtype=np.float64)

@@ -88,7 +88,9 @@ def evaluate_reference(
         if len(row["points"]) < 2:
             continue
         pts = np.asarray(row["points"], dtype=np.float64)[:, :dims]
-        preds.append((i, row["sample_id"], row["cls"], float(row["score"]), row["from_prior_query"], pts))
+        # a prediction is a closed ring where its row says so, else when it is a crossing
+        closed = bool(row["closed"]) if row.get("closed") is not None else row["cls"] == "ped_crossing"
+        preds.append((i, row["sample_id"], row["cls"], float(row["score"]), row["from_prior_query"], pts, closed))
     if max_per_sample is not None:
         by_sample: dict[str, list] = {}
         for p in preds:
@@ -108,7 +110,7 @@ def evaluate_reference(
         cls_pred = sorted([p for p in preds if p[2] == cls], key=lambda p: (-p[3], p[0]))
         best = []
         for p in cls_pred:
-            pts = resample_reference(p[5], False, num)
+            pts = resample_reference(p[5], p[6], num)
             best_k, best_d = None, np.inf
             for k, g in by_sample.get(p[1], []):
                 d = chamfer_reference(pts, g[2])

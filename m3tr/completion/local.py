@@ -39,7 +39,7 @@ from m3tr.datasets.config import LabelsConfig
 from m3tr.datasets.instances import SampleLabels, SampleSkipped, sample_instances
 from m3tr.datasets.labels import _instances_table, _mask_sources_table, log_samples  # the label conversion's tables
 from m3tr.errors import InputError, MissingFileError
-from m3tr.geometry import resample_polyline
+from m3tr.geometry import element_points
 from m3tr.maps.prior import PriorMap
 from m3tr.scenarios.config import ScenariosConfig
 
@@ -243,7 +243,7 @@ class PriorTables:
         rows = [inst for k in kept for inst in k]
         self.points = np.zeros((len(rows), num_points, point_dims), dtype=np.float32)
         for r, inst in enumerate(rows):
-            self.points[r] = resample_polyline(inst.points, num_points, closed=inst.closed)[:, :point_dims]
+            self.points[r] = element_points(inst.points, num_points, point_dims, inst.closed)
         self.labels = np.asarray([CLASS_INDEX[inst.cls] for inst in rows], dtype=np.int64)
         self.closed = np.asarray([inst.closed for inst in rows], dtype=bool)
         self.in_prior = np.ones((1, len(rows)), dtype=bool)

@@ -3,7 +3,7 @@
 :class:`MapTables` reads the tables once (``samples``, ``instances``, ``sample_splits``,
 ``scenarios``, ``scenario_samples``; schemas in :mod:`m3tr.schema`) and keeps them as flat
 arrays: every ground-truth element resampled by arc length to ``P`` points
-(:func:`m3tr.geometry.resample_polyline`) in one ``(M, P, D)`` array, per-sample offsets into
+(:func:`m3tr.geometry.element_points`) in one ``(M, P, D)`` array, per-sample offsets into
 it, and one ``(K, M)`` bool array of prior membership per scenario. :class:`MapDataset`
 indexes those arrays with two integer arrays (sample, scenario), so the generalist's
 n-fold dataset adds 16 bytes per pair and copies no sample. Sensor files named in
@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from m3tr.constants import CLASS_INDEX, SCENARIOS
 from m3tr.datasets.sensors import SensorFiles
 from m3tr.errors import InputError
-from m3tr.geometry import canonical_ring, resample_polyline
+from m3tr.geometry import element_points
 from m3tr.schema import read_table
 
 log = logging.getLogger(__name__)
@@ -138,13 +138,12 @@ class MapTables:
         m = len(order)
         out = np.zeros((m, self.num_points, self.point_dims), dtype=np.float32)
         for row, src in enumerate(order):
-            pts = verts[vert_offsets[src] : vert_offsets[src + 1], : self.point_dims]
+            pts = verts[vert_offsets[src] : vert_offsets[src + 1]]
             if len(pts) == 0:
                 raise InputError(f"{path}: instance {int(instance_ids[src])} of sample "
                                  f"{self.sample_ids[sample_idx[src]]!r} has no points")
-            if closed[src]:  # P distinct points around the ring from a canonical start
-                pts = canonical_ring(pts)
-            out[row] = resample_polyline(pts, self.num_points, closed=bool(closed[src]))
+            # closed: P distinct points around the ring from a canonical start
+            out[row] = element_points(pts, self.num_points, self.point_dims, bool(closed[src]))
         self.points = out
         self.labels = np.asarray([CLASS_INDEX[classes[i]] for i in order], dtype=np.int64)
         self.closed = closed[order]
