@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -142,17 +143,23 @@ def _require(table: pa.Table, columns: list[str], what: str) -> None:
         raise InputError(f"{what} table lacks column(s) {missing}; it has {table.column_names}")
 
 
-def _class_index(table: pa.Table, what: str, names=None) -> NDArray[np.int64]:
-    idx = pc.index_in(table.column("cls").cast(pa.string()), value_set=pa.array(CLASSES))
+def _index_in(col, values: list[str], message: Callable[[str, object, int], str], names=None) -> NDArray[np.int64]:
+    """Index of each value of the string column ``col`` in ``values``; a value outside them is an
+    error, ``message(row name, value, number of such rows)``, naming its first row."""
+    idx = pc.index_in(col, value_set=pa.array(values, pa.string()))
     bad = pc.is_null(idx).to_numpy(zero_copy_only=False)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
-        value = table.column("cls")[row].as_py()
-        raise InputError(
-            f"{what} row {_rowname(row, names)}: unknown class {value!r} ({int(bad.sum())} such row(s)); "
-            f"known classes: {list(CLASSES)}"
-        )
+        raise InputError(message(_rowname(row, names), col[row].as_py(), int(bad.sum())))
     return idx.to_numpy(zero_copy_only=False).astype(np.int64)
+
+
+def _class_index(table: pa.Table, what: str, names=None) -> NDArray[np.int64]:
+    return _index_in(
+        table.column("cls").cast(pa.string()), list(CLASSES),
+        lambda row, v, n: f"{what} row {row}: unknown class {v!r} ({n} such row(s)); known classes: {list(CLASSES)}",
+        names,
+    )
 
 
 def _ragged_points(table: pa.Table, what: str, dims: int, names=None) -> tuple[np.ndarray, np.ndarray]:
@@ -196,16 +203,11 @@ def _prepare(
     """
     cls = _class_index(table, what, names)
     points, offsets = _ragged_points(table, what, dims, names)
-    sample_ids = table.column("sample_id").cast(pa.string())
-    sidx = pc.index_in(sample_ids, value_set=pa.array(list(sample_index), pa.string()))
-    unknown = pc.is_null(sidx).to_numpy(zero_copy_only=False)
-    if unknown.any():
-        row = int(np.flatnonzero(unknown)[0])
-        raise InputError(
-            f"{what} row {_rowname(row, names)}: sample {sample_ids[row].as_py()!r} is not among the evaluated "
-            f"samples ({int(unknown.sum())} such row(s))"
-        )
-    sample = sidx.to_numpy(zero_copy_only=False).astype(np.int64)
+    sample = _index_in(
+        table.column("sample_id").cast(pa.string()), list(sample_index),
+        lambda row, v, n: f"{what} row {row}: sample {v!r} is not among the evaluated samples ({n} such row(s))",
+        names,
+    )
     if is_pred:
         score_col = table.column("score")
         if score_col.null_count:
@@ -263,15 +265,11 @@ def _decoding_index(table: pa.Table, what: str, names=None) -> NDArray[np.int64]
         col = col.cast(pa.string())
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as err:
         raise InputError(f"{what}: column 'decoding' is not a string column: {err}") from err
-    idx = pc.index_in(col, value_set=pa.array(DECODINGS))
-    bad = pc.is_null(idx).to_numpy(zero_copy_only=False)
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise InputError(
-            f"{what} row {_rowname(row, names)}: decoding {col[row].as_py()!r} ({int(bad.sum())} such row(s)); "
-            f"expected one of {list(DECODINGS)}"
-        )
-    return idx.to_numpy(zero_copy_only=False).astype(np.int64)
+    return _index_in(
+        col, list(DECODINGS),
+        lambda row, v, n: f"{what} row {row}: decoding {v!r} ({n} such row(s)); expected one of {list(DECODINGS)}",
+        names,
+    )
 
 
 def _decoding_mask(elements: _Elements, decoding: Decoding) -> NDArray[np.bool_]:

@@ -153,34 +153,29 @@ def _check_no_nulls(col: pa.ChunkedArray, name: str, path: Path, what: str) -> N
         raise InputError(f"{path}: {what} row {_first(pc.is_null(col))}: null {name} ({col.null_count} such row(s))")
 
 
-def _classes(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
-    col = table.column("cls")
-    _check_strings(col, "cls", path)
-    _check_no_nulls(col, "cls", path, what)
+def _known_strings(table: pa.Table, name: str, known: tuple[str, ...], path: Path, what: str, expected: str) -> pa.ChunkedArray:
+    """The string column ``name``, every value one of ``known`` (an error names the first row that is not)."""
+    col = table.column(name)
+    _check_strings(col, name, path)
+    _check_no_nulls(col, name, path, what)
     col = col.cast(pa.string())
-    unknown = pc.invert(pc.is_in(col, value_set=pa.array(CLASSES))).to_numpy(zero_copy_only=False)
+    unknown = pc.invert(pc.is_in(col, value_set=pa.array(known))).to_numpy(zero_copy_only=False)
     if unknown.any():
         row = int(np.flatnonzero(unknown)[0])
+        label = "class" if name == "cls" else name
         raise InputError(
-            f"{path}: {what} row {row}: unknown class {col[row].as_py()!r} ({int(unknown.sum())} such row(s)); "
-            f"known classes: {list(CLASSES)}"
+            f"{path}: {what} row {row}: unknown {label} {col[row].as_py()!r} ({int(unknown.sum())} such row(s)); "
+            f"{expected}"
         )
     return col
+
+
+def _classes(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
+    return _known_strings(table, "cls", CLASSES, path, what, f"known classes: {list(CLASSES)}")
 
 
 def _decodings(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
-    col = table.column("decoding")
-    _check_strings(col, "decoding", path)
-    _check_no_nulls(col, "decoding", path, what)
-    col = col.cast(pa.string())
-    unknown = pc.invert(pc.is_in(col, value_set=pa.array(DECODINGS))).to_numpy(zero_copy_only=False)
-    if unknown.any():
-        row = int(np.flatnonzero(unknown)[0])
-        raise InputError(
-            f"{path}: {what} row {row}: unknown decoding {col[row].as_py()!r} ({int(unknown.sum())} such row(s)); "
-            f"expected one of {list(DECODINGS)}"
-        )
-    return col
+    return _known_strings(table, "decoding", DECODINGS, path, what, f"expected one of {list(DECODINGS)}")
 
 
 def _sample_ids(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
