@@ -178,6 +178,15 @@ def _decodings(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
     return _known_strings(table, "decoding", DECODINGS, path, what, f"expected one of {list(DECODINGS)}")
 
 
+def _check_integers(table: pa.Table, name: str, path: Path, what: str) -> None:
+    """The column ``name`` holds integers and no nulls (an error names its first bad row)."""
+    col = table.column(name)
+    if not pa.types.is_integer(col.type):
+        row, value = _first_value(col)
+        raise InputError(f"{path}: column '{name}' has type {col.type} (row {row}: {value!r}); expected integers")
+    _check_no_nulls(col, name, path, what)
+
+
 def _sample_ids(table: pa.Table, path: Path, what: str) -> pa.ChunkedArray:
     col = table.column("sample_id")
     _check_strings(col, "sample_id", path)
@@ -381,11 +390,7 @@ def read_ground_truth(path: str | Path, dims: int = 3, need_instance_id: bool = 
         closed = pc.equal(cls, MapClass.PED_CROSSING.value)
     table = _replace(table, "closed", closed)
     if "instance_id" in table.column_names:
-        iid = table.column("instance_id")
-        if not pa.types.is_integer(iid.type):
-            row, value = _first_value(iid)
-            raise InputError(f"{path}: column 'instance_id' has type {iid.type} (row {row}: {value!r}); expected integers")
-        _check_no_nulls(iid, "instance_id", path, what)
+        _check_integers(table, "instance_id", path, what)
     return UserTable(_ordered(table, ["sample_id", "instance_id", "cls", "points", "closed"]), path)
 
 
@@ -422,11 +427,7 @@ def read_predictions(
     if "closed" in table.column_names:
         table = _replace(table, "closed", _flags(table, "closed", path, what))
     if "query" in table.column_names:
-        query = table.column("query")
-        if not pa.types.is_integer(query.type):
-            row, value = _first_value(query)
-            raise InputError(f"{path}: column 'query' has type {query.type} (row {row}: {value!r}); expected integers")
-        _check_no_nulls(query, "query", path, what)
+        _check_integers(table, "query", path, what)
     if "from_prior_query" in table.column_names:
         table = _replace(table, "from_prior_query", _flags(table, "from_prior_query", path, what))
     else:
