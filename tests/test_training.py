@@ -419,3 +419,22 @@ def test_fused_optimizer_makes_the_plain_adamw_update():
     for (name, a), b in zip(fused_model.state_dict().items(), plain_model.state_dict().values()):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5, msg=name)
     assert any(float((a - b).abs().max()) > 1e-3 for a, b in zip(fused_model.state_dict().values(), start.state_dict().values()))
+
+
+def test_deterministic_mode_is_set_without_importing_inductor():
+    """The trainer's deterministic switch is torch's own (deterministic, warn only), and it does
+    not import ``torch._inductor`` as ``torch.use_deterministic_algorithms`` does (2.6 s of
+    start-up per training process)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, torch\n"
+            "from m3tr.training.trainer import use_deterministic_algorithms\n"
+            "before = torch.are_deterministic_algorithms_enabled()\n"
+            "use_deterministic_algorithms()\n"
+            "print(before, torch.are_deterministic_algorithms_enabled(),\n"
+            "      torch.is_deterministic_algorithms_warn_only_enabled(), 'torch._inductor' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout.split()
+    assert out == ["False", "True", "True", "False"]

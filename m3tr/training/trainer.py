@@ -32,6 +32,7 @@ import contextlib
 import logging
 import math
 import random
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,6 +106,23 @@ def epoch_items(train_set: torch.utils.data.Dataset, cfg: TrainConfig) -> int:
     return int(num_samples)
 
 
+def use_deterministic_algorithms() -> None:
+    """``torch.use_deterministic_algorithms(True, warn_only=True)`` without its import of
+    ``torch._inductor``.
+
+    The public call imports ``torch._inductor.config`` to set inductor's own flag, which
+    costs about 2.6 s of start-up per training process (a fifth of a tiny-profile
+    ``train@`` stage). Nothing in m3tr compiles with inductor, so the process-wide
+    switch it sets next, ``torch._C._set_deterministic_algorithms``, is all that matters;
+    when inductor is loaded already (or that function is missing) the public call is used.
+    """
+    setter = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if setter is None or "torch._inductor" in sys.modules:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    else:
+        setter(True, warn_only=True)
+
+
 @dataclass
 class TrainResult:
     """What a finished :meth:`Trainer.fit` reports.
@@ -171,7 +189,7 @@ class Trainer:
         self.on_step = on_step
         self.use_amp = bool(cfg.amp and self.device.type == "cuda")
         if cfg.deterministic and self.device.type == "cpu":
-            torch.use_deterministic_algorithms(True, warn_only=True)
+            use_deterministic_algorithms()
             # Deterministic mode also fills every new tensor with NaN, a debugging aid for
             # kernels that read memory they did not write; no result depends on it, and on
             # the CPU it costs about 4 % of a training step.
