@@ -12,6 +12,7 @@ stages:
     cmd: python stages/check.py --out reports/study_plan.json --model-plans reports/plan
     deps:
       - stages/check.py
+      - m3tr/warm.py
       - m3tr/study.py
       - m3tr/reports/config.py
       - m3tr/training/config.py
@@ -42,6 +43,7 @@ stages:
     cmd: python stages/generate.py --out data/synth/av2 --summary data/synth/generate_summary.json
     deps:
       - stages/generate.py
+      - m3tr/warm.py
       - m3tr/synth/config.py
       - m3tr/synth/ground.py
       - m3tr/synth/roads.py
@@ -65,6 +67,7 @@ stages:
     cmd: python stages/convert_labels.py --dataset av2 --out data/labels/av2
     deps:
       - stages/convert_labels.py
+      - m3tr/warm.py
       - m3tr/datasets
       - m3tr/study.py
       - m3tr/formatting.py
@@ -93,6 +96,7 @@ stages:
     cmd: python stages/generate_nuscenes.py
     deps:
       - stages/generate_nuscenes.py
+      - m3tr/warm.py
       - m3tr/synth/nuscenes_layout.py
       - m3tr/synth/nuscenes_config.py
       - m3tr/datasets/av2.py
@@ -113,6 +117,7 @@ stages:
     cmd: python stages/convert_labels_nuscenes.py --dataset nuscenes --out data/labels/nuscenes
     deps:
       - stages/convert_labels_nuscenes.py
+      - m3tr/warm.py
       - m3tr/datasets/nuscenes.py
       - m3tr/datasets/nuscenes_config.py
       - m3tr/study.py
@@ -144,6 +149,7 @@ stages:
         --figures reports/figures/split_${key}
       deps:
         - stages/split.py
+        - m3tr/warm.py
         - m3tr/splits
         - m3tr/formatting.py
         - m3tr/schema.py
@@ -175,6 +181,7 @@ stages:
         --out data/scenarios/${key}
       deps:
         - stages/scenarios.py
+        - m3tr/warm.py
         - m3tr/scenarios
         - m3tr/schema.py
         - m3tr/config.py
@@ -206,6 +213,7 @@ stages:
         python stages/base.py --dataset ${key} --base-plan reports/plan/base/${key}.json --data data --models models
       deps:
         - stages/base.py
+        - m3tr/warm.py
         - m3tr/training
         - m3tr/model
         - m3tr/losses.py
@@ -254,6 +262,7 @@ stages:
         --loss-curve plots/train/${key}.json --val-curve plots/val/${key}.json
       deps:
         - stages/train.py
+        - m3tr/warm.py
         - m3tr/training
         - m3tr/model
         - m3tr/losses.py
@@ -301,6 +310,7 @@ stages:
         --predictions predictions
       deps:
         - stages/predict.py
+        - m3tr/warm.py
         - m3tr/training
         - m3tr/model
         - m3tr/evaluation
@@ -341,6 +351,7 @@ stages:
         --predictions predictions --models models --metrics metrics --bootstrap bootstrap --curves plots/pr
       deps:
         - stages/evaluate.py
+        - m3tr/warm.py
         - m3tr/evaluation
         - m3tr/study.py
         - m3tr/formatting.py
@@ -378,6 +389,7 @@ stages:
         --out completion --metrics metrics/completion
       deps:
         - stages/complete.py
+        - m3tr/warm.py
         - m3tr/completion
         - m3tr/maps
         - m3tr/datasets
@@ -424,6 +436,7 @@ stages:
       --predictions predictions --reports reports
     deps:
       - stages/tables.py
+      - m3tr/warm.py
       - m3tr/reports
       - m3tr/evaluation/bootstrap.py
       - m3tr/evaluation/jit.py

@@ -17,6 +17,10 @@ Usage: ``python stages/check.py --out reports/study_plan.json --model-plans repo
 
 from __future__ import annotations
 
+from m3tr.warm import hand_over
+
+hand_over(__name__)  # run in the warm stage process when one is up (m3tr/warm.py)
+
 import logging
 
 from m3tr.config import load_section

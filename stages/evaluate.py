@@ -15,6 +15,10 @@ Usage: ``python stages/evaluate.py --model m3tr_generalist --model-plan reports/
 
 from __future__ import annotations
 
+from m3tr.warm import hand_over
+
+hand_over(__name__)  # run in the warm stage process when one is up (m3tr/warm.py)
+
 from m3tr.config import load_section
 from m3tr.errors import run_main
 from m3tr.evaluation.config import EvaluateConfig

@@ -11,6 +11,10 @@ Usage: ``python stages/predict.py --model m3tr_generalist --model-plan reports/p
 
 from __future__ import annotations
 
+from m3tr.warm import hand_over
+
+hand_over(__name__)  # run in the warm stage process when one is up (m3tr/warm.py)
+
 from m3tr.errors import run_main
 from m3tr.stages import parse_stage_args, stage_parser
 from m3tr.study import planned_model
