@@ -6,8 +6,9 @@ torch, MLflow's SQL store, polars, scipy), and DVC starts one process per stage,
 study. So every ``stages/*.py`` calls :func:`hand_over` before its own imports:
 
 1. The script connects to the *warm server* of this Python and this m3tr (a Unix socket
-   under ``$TMPDIR/m3tr-warm-<uid>/``). If there is none, it starts one in the background
-   (it imports :data:`PRELOAD` there, on the other core) and runs itself as usual.
+   under ``$TMPDIR/m3tr-warm-<uid>/`` or ``$M3TR_WARM_DIR``). If there is none, it starts
+   one in the background (it imports :data:`PRELOAD` there, at idle priority: on a core no stage needs) and runs
+   itself as usual.
 2. If there is one, the script sends its arguments, working directory, environment and its
    standard input, output and error (the file descriptors themselves), and the server forks.
    The fork runs the script as ``python script.py`` would (``__main__``, the script's folder
@@ -41,6 +42,7 @@ from pathlib import Path
 
 ENV_SWITCH = "M3TR_WARM_START"
 ENV_IDLE = "M3TR_WARM_IDLE_S"
+ENV_DIR = "M3TR_WARM_DIR"
 #: Seconds a server waits for the next request before it exits.
 IDLE_S = 900.0
 #: What the server imports before it serves: the heavy imports of the stage scripts.
@@ -52,7 +54,7 @@ PRELOAD = (
 )
 #: Environment variables read when a library is imported (thread pools, devices, paths):
 #: part of the server's identity, so a script never runs in a server imported under others.
-_IMPORT_ENV_PREFIXES = ("OMP_", "MKL_", "OPENBLAS_", "TORCH", "PYTORCH", "CUDA", "NUMBA_", "PYTHON", "LD_", "MLFLOW_")
+_IMPORT_ENV_PREFIXES = ("OMP_", "MKL_", "OPENBLAS_", "TORCH", "PYTORCH", "CUDA", "NUMBA_", "PYTHON", "LD_")
 _HEADER = struct.Struct("!I")
 _FORWARDED = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -80,9 +82,10 @@ def server_key() -> str:
 
 
 def socket_path(key: str | None = None) -> Path:
-    """``$TMPDIR/m3tr-warm-<uid>/<key>.sock`` (a short path: Unix sockets allow 107 bytes)."""
-    folder = Path(tempfile.gettempdir()) / f"m3tr-warm-{os.getuid()}"
-    folder.mkdir(mode=0o700, exist_ok=True)
+    """``<folder>/<key>.sock``, the folder ``$M3TR_WARM_DIR`` or ``$TMPDIR/m3tr-warm-<uid>``
+    (a short path: a Unix socket's allows 107 bytes)."""
+    folder = Path(os.environ.get(ENV_DIR) or Path(tempfile.gettempdir()) / f"m3tr-warm-{os.getuid()}")
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     return folder / f"{key or server_key()}.sock"
 
 
@@ -236,17 +239,44 @@ def _read_request(conn: socket.socket) -> tuple[dict, list[int]]:
         raise
 
 
+def _set_policy(policy: int | None) -> bool:
+    """Switch this process's scheduling policy (``os.SCHED_IDLE``, ``os.SCHED_OTHER``)."""
+    if policy is None:
+        return False
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+def _load_kernels() -> int:
+    """The evaluation's numba kernels that the on-disk cache holds, loaded (0 if none)."""
+    try:
+        from m3tr.evaluation.jit import load_cached
+
+        return load_cached()
+    except Exception as err:
+        print(f"warm server: loading the compiled kernels failed: {err}", file=sys.stderr, flush=True)
+        return 0
+
+
 def serve(path: str | Path) -> None:
     """Import :data:`PRELOAD`, then serve scripts on the socket ``path`` until idle."""
     import importlib
 
     path = Path(path)
     key = path.stem
+    idle = _set_policy(getattr(os, "SCHED_IDLE", None))  # preload only on a core nothing else wants
     for name in PRELOAD:
         try:
             importlib.import_module(name)
         except Exception as err:  # a failed preload costs only its own start-up
             print(f"warm server: preloading {name} failed: {err}", file=sys.stderr, flush=True)
+    kernels = _load_kernels()
+    if idle and not _set_policy(os.SCHED_OTHER):  # the stages must not run at idle priority
+        print("warm server: cannot leave the idle scheduling policy; not serving", file=sys.stderr, flush=True)
+        return
     sources = _m3tr_sources()
     listener = _bind(path)
     if listener is None:
@@ -254,7 +284,8 @@ def serve(path: str | Path) -> None:
     inode = path.stat().st_ino
     listener.settimeout(float(os.environ.get(ENV_IDLE, IDLE_S)))
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # supervisors are reaped by the kernel
-    print(f"warm server {os.getpid()} on {path}: {len(sources)} m3tr modules loaded", file=sys.stderr, flush=True)
+    print(f"warm server {os.getpid()} on {path}: {len(sources)} m3tr modules and {kernels} "
+          "compiled kernels loaded", file=sys.stderr, flush=True)
     try:
         while True:
             try:
@@ -280,6 +311,7 @@ def serve(path: str | Path) -> None:
             for fd in fds:
                 os.close(fd)
             conn.close()
+            kernels = _load_kernels()  # those compiled (and cached) since, by the stages themselves
     finally:
         listener.close()
         try:

@@ -15,11 +15,15 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+#: Every kernel defined so far (for :func:`load_cached`).
+KERNELS: list[LazyKernel] = []
+
 
 class LazyKernel:
     """A function compiled with ``numba.njit(**options)`` when it is first called."""
 
     def __init__(self, func: Callable, options: dict[str, Any]) -> None:
+        KERNELS.append(self)
         self.py_func = func
         self._options = options
         self._dispatcher: Callable | None = None
@@ -48,3 +52,22 @@ def lazy_njit(**options: Any) -> Callable[[Callable], LazyKernel]:
         return LazyKernel(func, options)
 
     return wrap
+
+
+def load_cached() -> int:
+    """Load every compiled version of every kernel that numba's on-disk cache holds; return how
+    many. The warm stage server (:mod:`m3tr.warm`) calls it once, so that the stages it forks
+    find them loaded (about 0.5 s of every evaluation's start-up). Reads numba's cache index,
+    a private structure: a kernel whose index cannot be read is simply left to its first call.
+    """
+    loaded = 0
+    for kernel in KERNELS:
+        try:
+            dispatcher = kernel.dispatcher
+            index = dispatcher._cache._cache_file._load_index()
+            for key in index:
+                dispatcher.compile(key[0])
+                loaded += 1
+        except Exception:  # best effort: the first call compiles or loads it
+            continue
+    return loaded
