@@ -33,6 +33,10 @@ stages:
       - tables
       - predict
       - evaluate.split
+      - evaluate.thresholds_m
+      - evaluate.num_sample_points
+      - evaluate.dims
+      - evaluate.max_predictions_per_sample
     outs:
       - reports/study_plan.json:
           cache: false
@@ -289,15 +293,12 @@ stages:
         - data/scenarios/${item.dataset}/scenario_samples.parquet
         - data/synth/${item.dataset}
         - models/base/${item.dataset}
+      # The model:, train:, base: and validation evaluate: parameters reach train@ through its
+      # plan file (reports/plan/<model>.json: "training", "base"; m3tr.training.config.training_identity),
+      # which check rewrites and which changes only with this model's own training: the lock
+      # keeps one hash of them per model instead of a copy of those sections.
       params:
         - models.${key}
-        - model
-        - train
-        - base
-        - evaluate.thresholds_m
-        - evaluate.num_sample_points
-        - evaluate.dims
-        - evaluate.max_predictions_per_sample
       outs:
         - models/${key}
         - plots/train/${key}.json

@@ -252,10 +252,10 @@ def _set_policy(policy: int | None) -> bool:
 
 def _load_kernels() -> int:
     """The evaluation's numba kernels that the on-disk cache holds, loaded (0 if none)."""
-    try:
-        from m3tr.evaluation.jit import load_cached
+    import importlib
 
-        return load_cached()
+    try:  # by name, as PRELOAD: what the server preloads is no dependency of a stage's results
+        return importlib.import_module("m3tr.evaluation.jit").load_cached()
     except Exception as err:
         print(f"warm server: loading the compiled kernels failed: {err}", file=sys.stderr, flush=True)
         return 0

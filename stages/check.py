@@ -28,7 +28,7 @@ from m3tr.errors import run_main
 from m3tr.reports.config import TablesConfig
 from m3tr.stages import parse_stage_args, stage_parser
 from m3tr.study import check_study, write_plan
-from m3tr.training.config import check_training
+from m3tr.training.config import check_training, plan_training
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_stage_args(parser, argv)
     plan = check_study(args.params, load_section(TablesConfig, "tables", args.params).datasets)
     check_training(args.params)
-    write_plan(plan, args.out, args.model_plans)
+    write_plan(plan_training(plan, args.params), args.out, args.model_plans)
     logging.info("study plan: %d models, %d tables -> %s", len(plan["models"]), len(plan["tables"]), args.out)
     return 0
 

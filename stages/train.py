@@ -28,6 +28,7 @@ from m3tr.errors import run_main
 from m3tr.io import write_json
 from m3tr.stages import parse_stage_args, stage_parser
 from m3tr.study import planned_model
+from m3tr.training.config import check_planned_training
 from m3tr.training.pipeline import train_model, training_curves
 
 
@@ -38,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-mlflow", action="store_true", help="do not track the run in MLflow")
     args = parse_stage_args(parser, argv)
     planned_model(args.model, args.params, args.model_plan)
+    check_planned_training(args.model, args.params, args.model_plan)
     summary = train_model(args.model, args.params, args.data, args.models, track=not args.no_mlflow)
     if os.environ.get("RANK", "0") == "0":
         loss, validation = training_curves(summary["history"])

@@ -159,7 +159,8 @@ def test_per_dataset_stages_follow_the_datasets_section():
 
 def test_every_model_trains_after_its_datasets_base():
     """``train@<model>`` depends on ``models/base/<dataset>`` (written by ``base@<dataset>``, which
-    reads its plan from ``check``) and on the ``base`` parameters; no other stage writes there."""
+    reads its plan from ``check``) and on the ``base`` parameters (through its plan file); no
+    other stage writes there."""
     import networkx as nx
     from dvc.repo import Repo
 
@@ -170,7 +171,9 @@ def test_every_model_trains_after_its_datasets_base():
         assert "base" in base["params"] and "train" in base["params"] and "model" in base["params"]
     for name, spec in params["models"].items():
         train = stages()[f"train@{name}"]
-        assert f"models/base/{spec['dataset']}" in train["deps"] and "base" in train["params"], name
+        # the base parameters reach train@ through its plan file (its "base" entry), which check writes
+        assert f"models/base/{spec['dataset']}" in train["deps"] and f"reports/plan/{name}.json" in train["deps"], name
+    assert "base" in stages()["check"]["params"]
     repo = Repo(str(REPO))
     by_name = {s.addressing: s for s in repo.index.graph.nodes}
     assert nx.has_path(repo.index.graph, by_name["train@m3tr_generalist"], by_name["base@av2"])

@@ -15,7 +15,7 @@ from m3tr.config import ConfigError
 from m3tr.constants import CLASSES
 from m3tr.study import Method, load_models, model_spec
 from m3tr.training import pipeline
-from m3tr.training.config import TrainConfig, model_section, train_config
+from m3tr.training.config import VALIDATION_EVALUATE_KEYS, TrainConfig, model_section, train_config
 from m3tr.training.data import MapDataset, MapTables, TablePaths, collate
 from m3tr.training.samplers import EpochSampler, regime_pairs
 from m3tr.training.trainer import lr_factor, param_groups
@@ -274,10 +274,13 @@ def test_resume_fingerprint_covers_what_the_training_reads(world):
     }
     for key, edit in unchanged.items():
         assert fp(edit) == base, key
-    # the evaluate keys in the fingerprint are the evaluate parameters of train@ in dvc.yaml
-    stage_params = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]["train"]["do"]["params"]
-    declared = {p.split(".", 1)[1] for p in stage_params if isinstance(p, str) and p.startswith("evaluate.")}
-    assert declared == set(pipeline.VALIDATION_EVALUATE_KEYS)
+    # the evaluate keys in the fingerprint reach train@ through its plan file: check, which writes
+    # it, declares them (and train@ declares no section the plan carries)
+    graph = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    check_params = {p for p in graph["check"]["params"] if isinstance(p, str)}
+    assert {f"evaluate.{k}" for k in VALIDATION_EVALUATE_KEYS} <= check_params
+    assert {"model", "train", "base"} <= check_params
+    assert graph["train"]["do"]["params"] == ["models.${key}"]
 
 
 def test_ddp_two_gloo_processes_match_single_process(world, tmp_path):
@@ -438,3 +441,43 @@ def test_deterministic_mode_is_set_without_importing_inductor():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1]).stdout.split()
     assert out == ["False", "True", "True", "False"]
+
+
+def test_each_plan_file_carries_its_models_training_and_a_stale_one_is_refused(tmp_path):
+    """``check`` writes each model's training identity into its plan file, which train@ depends
+    on instead of the model:/train:/base:/evaluate: sections: a change of one model's training
+    changes its plan file only, a neutral train key changes none, and a plan written for other
+    parameters is refused naming the file."""
+    import yaml
+
+    from conftest import REPO
+    from m3tr.study import check_study, write_plan
+    from m3tr.training.config import check_planned_training, plan_training
+
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    report = params["tables"]["datasets"]
+
+    def plans(data, folder):
+        write_plan(plan_training(check_study(data, report), data), folder / "study_plan.json", folder / "plan")
+        return {p.name: p.read_text() for p in (folder / "plan").glob("*.json")}
+
+    before = plans(params, tmp_path / "a")
+    name = "m3tr_expert_ego_lane_masked"
+    check_planned_training(name, params, tmp_path / "a" / "plan" / f"{name}.json")
+
+    edited = copy.deepcopy(params)
+    edited["models"][name].setdefault("train", {})["lr"] = 1e-3
+    after = plans(edited, tmp_path / "b")
+    assert [k for k in before if before[k] != after[k]] == [f"{name}.json"]
+    stale = rf"{name}\.json: planned for other parameters .*differ in models\.{name}, train\); run dvc repro check"
+    with pytest.raises(ConfigError, match=stale):
+        check_planned_training(name, edited, tmp_path / "a" / "plan" / f"{name}.json")
+
+    neutral = copy.deepcopy(params)
+    neutral["train"]["num_workers"] = 3
+    assert plans(neutral, tmp_path / "c") == before
+
+    validation = copy.deepcopy(params)
+    validation["evaluate"]["thresholds_m"] = [1.0]
+    changed = plans(validation, tmp_path / "d")
+    assert all(changed[k] != before[k] for k in before if k != "base")

@@ -15,11 +15,12 @@ model from scratch (``profiles/paper.yaml`` disables it; ``docs/benchmark.md``).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from m3tr.config import Checked, ConfigError, FieldError, Range, from_dict, load_yaml, merge_overrides
+from m3tr.config import Checked, ConfigError, FieldError, Range, from_dict, load_yaml, merge_overrides, to_dict
 from m3tr.study import BASE_DIR, METHOD_PRESETS, ModelSpec, base_spec, load_models
 
 
@@ -314,3 +315,68 @@ def check_base(data: dict, specs: dict[str, ModelSpec], where: str = "params.yam
         for dataset in sorted({s.dataset for s in specs.values()}):
             from_dict(ModelConfig, model_section(base_spec(dataset), data, f"{BASE_DIR}/{dataset}"),
                       f"{where}:model (the base of {dataset})")
+
+
+#: ``train:`` keys that do not change the weights (not part of :func:`training_identity`).
+NEUTRAL_TRAIN_KEYS = ("num_workers", "log_every_steps", "device")
+#: The ``evaluate:`` keys the validation reads (it picks ``best.pt``); the split and the
+#: bootstrap settings are read by ``predict@`` / ``evaluate@`` only and change no weights.
+VALIDATION_EVALUATE_KEYS = ("thresholds_m", "num_sample_points", "dims", "max_predictions_per_sample")
+
+
+def training_identity(spec: ModelSpec, model_raw: dict[str, Any], train: TrainConfig, params: dict) -> dict[str, Any]:
+    """Every parameter that decides a training's weights, as JSON: the model's ``models:``
+    entry (``spec``), its ``model:`` section after the method preset and overrides, its
+    ``train:`` section after overrides (without :data:`NEUTRAL_TRAIN_KEYS`) and the
+    validation's ``evaluate:`` keys (:data:`VALIDATION_EVALUATE_KEYS`).
+
+    The ``check`` stage writes it into each model's plan file (``training``), which is what
+    ``train@<model>`` depends on instead of the ``model:``, ``train:``, ``base:`` and
+    ``evaluate:`` sections: the plan changes only when the model's own training does, and
+    ``dvc.lock`` holds one hash per model instead of a copy of those sections (a lock 30 %
+    smaller, which DVC rewrites after every stage). The training's resume fingerprint
+    hashes the same mapping (:func:`m3tr.training.pipeline.fingerprint`).
+    """
+    evaluate = params.get("evaluate")
+    if isinstance(evaluate, dict):
+        evaluate = {k: v for k, v in evaluate.items() if k in VALIDATION_EVALUATE_KEYS}
+    train_dict = {k: v for k, v in to_dict(train).items() if k not in NEUTRAL_TRAIN_KEYS}
+    return json.loads(json.dumps({"spec": to_dict(spec), "model": model_raw, "train": train_dict, "evaluate": evaluate},
+                                 sort_keys=True, default=str))
+
+
+def model_training_identity(name: str, params: dict) -> dict[str, Any]:
+    """:func:`training_identity` of model ``name`` of ``params`` (what ``check`` plans)."""
+    spec = load_models(params)[name]
+    return training_identity(spec, model_section(spec, params, name), train_config(spec, params, name), params)
+
+
+def plan_training(plan: dict[str, Any], params: str | Path | dict) -> dict[str, Any]:
+    """The plan of :func:`m3tr.study.check_study` with each model's :func:`training_identity`
+    added (``training``)."""
+    data = params if isinstance(params, dict) else load_yaml(params)
+    for name, entry in plan["models"].items():
+        entry["training"] = model_training_identity(name, data)
+    return plan
+
+
+def check_planned_training(name: str, params: str | Path | dict, plan_path: str | Path) -> None:
+    """Fail unless the plan file of model ``name`` (its ``training``, written by ``check``) is
+    what ``params`` says now: a stage run by hand after an edit of ``params.yaml`` must not
+    train on a plan that ``check`` wrote for other parameters.
+
+    Raises:
+        ConfigError: naming the plan file, the parts that differ and how to refresh it.
+    """
+    data = params if isinstance(params, dict) else load_yaml(params)
+    try:
+        planned = json.loads(Path(plan_path).read_text()).get("training")
+    except (OSError, ValueError, AttributeError) as err:
+        raise ConfigError(f"{plan_path}: not a plan file of the check stage ({err}); run dvc repro check") from err
+    now = model_training_identity(name, data)
+    if planned != now:
+        sections = {"spec": f"models.{name}", "model": "model", "train": "train", "evaluate": "evaluate"}
+        differ = [sections[k] for k in sections if now.get(k) != (planned or {}).get(k)]
+        raise ConfigError(f"{plan_path}: planned for other parameters of model {name!r} than {_where(params)}'s "
+                          f"(they differ in {', '.join(differ) or 'the plan format'}); run dvc repro check "
+                          f"(or stages/check.py)")

@@ -57,6 +57,7 @@ from m3tr.training.config import (
     model_section,
     predict_config,
     train_config,
+    training_identity,
 )
 from m3tr.training.data import MapDataset, MapTables, TablePaths
 from m3tr.training.ddp import DistContext, init_distributed
@@ -192,14 +193,6 @@ def build_train_set(job: Job, tables: MapTables) -> MapDataset:
 _CODE_ROOT = Path(__file__).resolve().parents[1]
 _CODE_FILES = ("model", "training", "evaluation", "losses.py", "matching.py", "geometry.py", "datasets/av2.py",
                "datasets/nuscenes.py", "datasets/sensors.py", "study.py", "schema.py", "config.py", "constants.py")
-#: Train parameters that do not change the weights.
-_NEUTRAL_TRAIN_KEYS = ("num_workers", "log_every_steps", "device")
-#: The ``evaluate:`` keys the validation reads (it picks ``best.pt``): the ``evaluate.*``
-#: parameters of ``train@<model>`` in ``dvc.yaml``. The split and the bootstrap settings are
-#: read by ``predict@`` / ``evaluate@`` only and change no weights.
-VALIDATION_EVALUATE_KEYS = ("thresholds_m", "num_sample_points", "dims", "max_predictions_per_sample")
-
-
 def code_fingerprint() -> str:
     """MD5 over the sources that define the computation: a checkpoint written by other code
     (e.g. before a change to the model) is not resumed."""
@@ -240,18 +233,13 @@ def sensor_fingerprint(tables: MapTables) -> str:
 def fingerprint(job: Job, tables: MapTables | None = None, params: dict | None = None) -> str:
     """Identity of a training: everything that determines its weights.
 
-    That is the model's ``models:`` entry, the ``model:`` section after the method preset,
-    the ``train:`` section (except :data:`_NEUTRAL_TRAIN_KEYS`), the ``evaluate:`` keys of the
-    validation that picks ``best.pt`` (:data:`VALIDATION_EVALUATE_KEYS`), the contents of :meth:`Job.input_files`, the sizes of the
+    That is :func:`~m3tr.training.config.training_identity` (the model's ``models:`` entry, the
+    ``model:`` and ``train:`` sections as the model sees them, the validation's ``evaluate:``
+    keys), the contents of :meth:`Job.input_files`, the sizes of the
     sensor files (:func:`sensor_fingerprint`, with ``tables``) and the code
     (:func:`code_fingerprint`) -- the parameters and dependencies of ``train@<model>``.
     """
-    train = {k: v for k, v in to_dict(job.train).items() if k not in _NEUTRAL_TRAIN_KEYS}
-    evaluate = (params or {}).get("evaluate")
-    if isinstance(evaluate, dict):
-        evaluate = {k: v for k, v in evaluate.items() if k in VALIDATION_EVALUATE_KEYS}
-    blob = json.dumps({"model": job.model_raw, "train": train, "spec": to_dict(job.spec), "evaluate": evaluate},
-                      sort_keys=True, default=str)
+    blob = json.dumps(training_identity(job.spec, job.model_raw, job.train, params or {}), sort_keys=True)
     parts = [blob] + [_file_digest(p) for p in job.input_files()]
     if tables is not None:
         parts.append(sensor_fingerprint(tables))
