@@ -161,8 +161,11 @@ def start_server(path: Path) -> None:
             "from m3tr.warm import serve; serve(sys.argv[2])")
     try:
         with open(path.with_name("server.log"), "ab") as log:
+            # its own process group (a Ctrl-C of dvc repro is not for it) in the same session:
+            # a new session would be a scheduling group of its own, where its idle priority
+            # while it preloads would not yield to the stages
             subprocess.Popen([sys.executable, "-c", code, json.dumps(sys.path[1:]), str(path)], env=env,
-                             stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True,
+                             stdin=subprocess.DEVNULL, stdout=log, stderr=log, process_group=0,
                              close_fds=True, cwd=path.parent)
     except OSError:
         pass
@@ -263,10 +266,23 @@ def _load_kernels() -> int:
 
 def serve(path: str | Path) -> None:
     """Import :data:`PRELOAD`, then serve scripts on the socket ``path`` until idle."""
+    import fcntl
     import importlib
 
     path = Path(path)
     key = path.stem
+    import time
+
+    lock = open(path.with_suffix(".lock"), "w")  # held for the server's life: one server per key
+    for attempt in range(40):
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except OSError:  # another server of this key is starting, serving, or making way (stale)
+            if attempt == 39:
+                lock.close()
+                return
+            time.sleep(0.05)
     idle = _set_policy(getattr(os, "SCHED_IDLE", None))  # preload only on a core nothing else wants
     for name in PRELOAD:
         try:
@@ -307,6 +323,7 @@ def serve(path: str | Path) -> None:
                 continue
             if os.fork() == 0:
                 listener.close()
+                lock.close()
                 _supervise(conn, fds, request)  # never returns
             for fd in fds:
                 os.close(fd)
@@ -314,6 +331,7 @@ def serve(path: str | Path) -> None:
             kernels = _load_kernels()  # those compiled (and cached) since, by the stages themselves
     finally:
         listener.close()
+        lock.close()
         try:
             if path.stat().st_ino == inode:
                 path.unlink()
