@@ -1,7 +1,23 @@
 # The m3tr study as one DVC graph. Each stage is a thin script in stages/ over the m3tr
-# library; its cmd names every path it reads and writes, and its deps list the script and
-# every project module it imports (tests/test_dvc_graph.py checks both from the source).
+# library; its cmd names every path it reads and writes, and its deps name its code through
+# its script's manifest (reports/code/<script>.json, written by the code stage: the script
+# and every project module it imports), beside the data it reads (tests/test_dvc_graph.py
+# checks both from the source).
 stages:
+  # The code manifest of every stage script (stages/code.py, m3tr/imports.py): the script and
+  # every m3tr module it imports (read with ast, lazy imports included) with their MD5, one
+  # reports/code/<script>.json each. Every other stage depends on its script's manifest for
+  # its code: a stage re-runs when its script or a module it imports changes, and only then,
+  # and dvc.lock keeps one entry for a stage's code instead of one per module
+  # (tests/test_dvc_graph.py checks the manifests against the source).
+  code:
+    cmd: python stages/code.py --stages stages --out reports/code
+    deps:
+      - stages
+      - m3tr
+    outs:
+      - reports/code:
+          cache: false
   # The study check: validates datasets/models/tables and every model's train/model sections
   # before anything is trained; fails the repro naming an unknown method, scenario or dataset,
   # a table role no model plays, a naive generalist with another step budget than its
@@ -11,19 +27,7 @@ stages:
   check:
     cmd: python stages/check.py --out reports/study_plan.json --model-plans reports/plan
     deps:
-      - stages/check.py
-      - m3tr/warm.py
-      - m3tr/study.py
-      - m3tr/reports/config.py
-      - m3tr/training/config.py
-      - m3tr/model
-      - m3tr/losses.py
-      - m3tr/matching.py
-      - m3tr/config.py
-      - m3tr/constants.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/stages.py
+      - reports/code/check.json
     params:
       - datasets
       - models
@@ -46,20 +50,7 @@ stages:
   generate:
     cmd: python stages/generate.py --out data/synth/av2 --summary data/synth/generate_summary.json
     deps:
-      - stages/generate.py
-      - m3tr/warm.py
-      - m3tr/synth/config.py
-      - m3tr/synth/ground.py
-      - m3tr/synth/roads.py
-      - m3tr/synth/routes.py
-      - m3tr/synth/sensors.py
-      - m3tr/synth/av2_writer.py
-      - m3tr/synth/world.py
-      - m3tr/geometry.py
-      - m3tr/config.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/stages.py
+      - reports/code/generate.json
     params:
       - generate
     outs:
@@ -70,18 +61,7 @@ stages:
   convert_labels_av2:
     cmd: python stages/convert_labels.py --dataset av2 --out data/labels/av2
     deps:
-      - stages/convert_labels.py
-      - m3tr/warm.py
-      - m3tr/datasets
-      - m3tr/study.py
-      - m3tr/formatting.py
-      - m3tr/geometry.py
-      - m3tr/schema.py
-      - m3tr/config.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/constants.py
-      - m3tr/stages.py
+      - reports/code/convert_labels.json
       - ${datasets.av2.root}
     params:
       - datasets.av2.root
@@ -99,18 +79,7 @@ stages:
   generate_nuscenes:
     cmd: python stages/generate_nuscenes.py
     deps:
-      - stages/generate_nuscenes.py
-      - m3tr/warm.py
-      - m3tr/synth/nuscenes_layout.py
-      - m3tr/synth/nuscenes_config.py
-      - m3tr/datasets/av2.py
-      - m3tr/study.py
-      - m3tr/geometry.py
-      - m3tr/config.py
-      - m3tr/constants.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/stages.py
+      - reports/code/generate_nuscenes.json
       - ${generate_nuscenes.source}
     params:
       - generate_nuscenes
@@ -120,18 +89,7 @@ stages:
   convert_labels_nuscenes:
     cmd: python stages/convert_labels_nuscenes.py --dataset nuscenes --out data/labels/nuscenes
     deps:
-      - stages/convert_labels_nuscenes.py
-      - m3tr/warm.py
-      - m3tr/datasets/nuscenes.py
-      - m3tr/datasets/nuscenes_config.py
-      - m3tr/study.py
-      - m3tr/geometry.py
-      - m3tr/schema.py
-      - m3tr/config.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/constants.py
-      - m3tr/stages.py
+      - reports/code/convert_labels_nuscenes.json
       - ${datasets.nuscenes.root}
     params:
       - datasets.nuscenes
@@ -152,16 +110,7 @@ stages:
         python stages/split.py --dataset ${key} --labels data/labels/${key} --out data/split/${key}
         --figures reports/figures/split_${key}
       deps:
-        - stages/split.py
-        - m3tr/warm.py
-        - m3tr/splits
-        - m3tr/formatting.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/split.json
         - data/labels/${key}/samples.parquet
       params:
         - split.leak_radius_m
@@ -184,15 +133,7 @@ stages:
         python stages/scenarios.py --dataset ${key} --labels data/labels/${key} --split data/split/${key}
         --out data/scenarios/${key}
       deps:
-        - stages/scenarios.py
-        - m3tr/warm.py
-        - m3tr/scenarios
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/scenarios.json
         - data/labels/${key}/samples.parquet
         - data/labels/${key}/instances.parquet
         - data/labels/${key}/mask_sources.parquet
@@ -216,26 +157,7 @@ stages:
       cmd: >-
         python stages/base.py --dataset ${key} --base-plan reports/plan/base/${key}.json --data data --models models
       deps:
-        - stages/base.py
-        - m3tr/warm.py
-        - m3tr/training
-        - m3tr/model
-        - m3tr/losses.py
-        - m3tr/matching.py
-        - m3tr/evaluation
-        - m3tr/datasets/av2.py
-        - m3tr/datasets/nuscenes.py
-        - m3tr/datasets/nuscenes_config.py
-        - m3tr/datasets/sensors.py
-        - m3tr/study.py
-        - m3tr/tracking.py
-        - m3tr/geometry.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/base.json
         - reports/plan/base/${key}.json
         - data/labels/${key}/samples.parquet
         - data/labels/${key}/instances.parquet
@@ -265,26 +187,7 @@ stages:
         python stages/train.py --model ${key} --model-plan reports/plan/${key}.json --data data --models models
         --loss-curve plots/train/${key}.json --val-curve plots/val/${key}.json
       deps:
-        - stages/train.py
-        - m3tr/warm.py
-        - m3tr/training
-        - m3tr/model
-        - m3tr/losses.py
-        - m3tr/matching.py
-        - m3tr/evaluation
-        - m3tr/datasets/av2.py
-        - m3tr/datasets/nuscenes.py
-        - m3tr/datasets/nuscenes_config.py
-        - m3tr/datasets/sensors.py
-        - m3tr/study.py
-        - m3tr/tracking.py
-        - m3tr/geometry.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/train.json
         - reports/plan/${key}.json
         - data/labels/${item.dataset}/samples.parquet
         - data/labels/${item.dataset}/instances.parquet
@@ -310,26 +213,7 @@ stages:
         python stages/predict.py --model ${key} --model-plan reports/plan/${key}.json --data data --models models
         --predictions predictions
       deps:
-        - stages/predict.py
-        - m3tr/warm.py
-        - m3tr/training
-        - m3tr/model
-        - m3tr/evaluation
-        - m3tr/losses.py
-        - m3tr/matching.py
-        - m3tr/datasets/av2.py
-        - m3tr/datasets/nuscenes.py
-        - m3tr/datasets/nuscenes_config.py
-        - m3tr/datasets/sensors.py
-        - m3tr/study.py
-        - m3tr/tracking.py
-        - m3tr/geometry.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/predict.json
         - reports/plan/${key}.json
         - models/${key}
         - data/labels/${item.dataset}/samples.parquet
@@ -351,17 +235,7 @@ stages:
         python stages/evaluate.py --model ${key} --model-plan reports/plan/${key}.json --data data
         --predictions predictions --models models --metrics metrics --bootstrap bootstrap --curves plots/pr
       deps:
-        - stages/evaluate.py
-        - m3tr/warm.py
-        - m3tr/evaluation
-        - m3tr/study.py
-        - m3tr/formatting.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/evaluate.json
         - reports/plan/${key}.json
         - predictions/${key}
         - models/${key}/run.json
@@ -389,28 +263,7 @@ stages:
         python stages/complete.py --model ${item} --model-plan reports/plan/${item}.json --data data --models models
         --out completion --metrics metrics/completion
       deps:
-        - stages/complete.py
-        - m3tr/warm.py
-        - m3tr/completion
-        - m3tr/maps
-        - m3tr/datasets
-        - m3tr/scenarios
-        - m3tr/training
-        - m3tr/model
-        - m3tr/evaluation
-        - m3tr/study.py
-        - m3tr/losses.py
-        - m3tr/matching.py
-        - m3tr/tracking.py
-        - m3tr/viz.py
-        - m3tr/geometry.py
-        - m3tr/schema.py
-        - m3tr/config.py
-        - m3tr/errors.py
-        - m3tr/formatting.py
-        - m3tr/io.py
-        - m3tr/constants.py
-        - m3tr/stages.py
+        - reports/code/complete.json
         - reports/plan/${item}.json
         - models/${item}
         - data/labels/av2/samples.parquet
@@ -436,22 +289,7 @@ stages:
       python stages/tables.py --plan reports/study_plan.json --metrics metrics --bootstrap bootstrap --data data
       --predictions predictions --reports reports
     deps:
-      - stages/tables.py
-      - m3tr/warm.py
-      - m3tr/reports
-      - m3tr/evaluation/bootstrap.py
-      - m3tr/evaluation/jit.py
-      - m3tr/study.py
-      - m3tr/formatting.py
-      - m3tr/tracking.py
-      - m3tr/viz.py
-      - m3tr/geometry.py
-      - m3tr/schema.py
-      - m3tr/config.py
-      - m3tr/errors.py
-      - m3tr/io.py
-      - m3tr/constants.py
-      - m3tr/stages.py
+      - reports/code/tables.json
       - reports/study_plan.json
       - metrics
       - bootstrap

@@ -11,7 +11,7 @@ import shlex
 import shutil
 import subprocess
 import sys
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import pytest
@@ -59,22 +59,67 @@ def test_every_stage_runs_a_stage_script():
         assert _script(stage["cmd"]).is_file(), name
 
 
+def _code_deps(stage: dict) -> list[str]:
+    """What a stage's deps say of its code: its own m3tr/ and stages/ deps, plus the files its
+    script's code manifest lists (``reports/code/<script>.json``, as the ``code`` stage writes it:
+    :func:`m3tr.imports.manifest`)."""
+    code = [d for d in stage["deps"] if d.startswith(("m3tr/", "stages/")) or d in ("m3tr", "stages")]
+    for dep in stage["deps"]:
+        if dep.startswith("reports/code/"):
+            script = REPO / "stages" / f"{Path(dep).stem}.py"
+            code += list(_manifest(script)) if script.is_file() else []
+    return code
+
+
+@cache
+def _manifest(script: Path) -> dict[str, str]:
+    from m3tr.imports import manifest
+
+    return manifest(script, REPO)
+
+
 def test_deps_cover_every_module_a_stage_imports():
+    """Each stage depends on its script's manifest (or the code itself), and the manifest lists the
+    script and every module it imports, by this test's own reading of the source."""
     missing = {}
     for name, stage in stages().items():
         script = _script(stage["cmd"])
+        if name != "code":
+            assert f"reports/code/{script.stem}.json" in stage["deps"], name
         needed = [str(script.relative_to(REPO))] + sorted(str(module_file(m).relative_to(REPO)) for m in closure(script))
-        lacking = [path for path in needed if not _covered(path, stage["deps"])]
+        code = _code_deps(stage)
+        lacking = [path for path in needed if not _covered(path, code)]
         if lacking:
             missing[name] = lacking
     assert not missing, f"dvc.yaml: stage deps lack the modules their scripts import: {missing}"
 
 
+def test_the_code_stage_comes_first_and_reads_all_the_code():
+    """``code`` depends on the whole ``m3tr`` and ``stages`` folders and writes the manifests every
+    other stage depends on; its manifests list exactly the files of the import closure."""
+    import networkx as nx
+    from dvc.repo import Repo
+
+    from m3tr.imports import manifest
+
+    code = stages()["code"]
+    assert sorted(code["deps"]) == ["m3tr", "stages"] and code["outs"] == ["reports/code"]
+    for script in sorted((REPO / "stages").glob("*.py")):
+        listed = set(manifest(script, REPO))
+        assert listed == {f"stages/{script.name}"} | {str(module_file(m).relative_to(REPO)) for m in closure(script)}
+    repo = Repo(str(REPO))
+    by_name = {s.addressing: s for s in repo.index.graph.nodes}
+    for name in by_name:
+        if name != "code":
+            assert nx.has_path(repo.index.graph, by_name[name], by_name["code"]), name
+    repo.close()
+
+
 def test_the_check_can_fail():
-    """A stage without one of the modules it imports is reported."""
+    """A stage whose manifest lacks one of the modules it imports is reported."""
     stage = stages()["evaluate@maptrv2"]
     script = _script(stage["cmd"])
-    deps = [d for d in stage["deps"] if d != "m3tr/study.py"]
+    deps = [d for d in _code_deps(stage) if d != "m3tr/study.py"]
     assert "m3tr.study" in closure(script)
     assert not _covered("m3tr/study.py", deps)
 
@@ -110,7 +155,8 @@ def test_paths_are_on_cmd():
         on_cmd = [w for w in shlex.split(stage["cmd"]) if "/" in w or w in ("data", "models", "predictions", "metrics",
                                                                                "bootstrap", "reports", "completion")]
         from_params = _params_values(stage["params"])
-        paths = [p for p in stage["deps"] + stage["outs"] if not p.startswith(("m3tr/", "stages/"))]
+        paths = [p for p in stage["deps"] + stage["outs"]
+                 if not p.startswith(("m3tr/", "stages/", "reports/code/")) and p not in ("m3tr", "stages")]
         lacking = [p for p in paths if not _covered(p, on_cmd + from_params)]
         if lacking:
             bad[name] = lacking

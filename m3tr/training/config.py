@@ -324,7 +324,7 @@ NEUTRAL_TRAIN_KEYS = ("num_workers", "log_every_steps", "device")
 VALIDATION_EVALUATE_KEYS = ("thresholds_m", "num_sample_points", "dims", "max_predictions_per_sample")
 
 
-def training_identity(spec: ModelSpec, model_raw: dict[str, Any], train: TrainConfig, params: dict) -> dict[str, Any]:
+def training_identity(spec: ModelSpec, model_raw: dict[str, Any] | None, train: TrainConfig, params: dict) -> dict[str, Any]:
     """Every parameter that decides a training's weights, as JSON: the model's ``models:``
     entry (``spec``), its ``model:`` section after the method preset and overrides, its
     ``train:`` section after overrides (without :data:`NEUTRAL_TRAIN_KEYS`) and the
@@ -348,7 +348,8 @@ def training_identity(spec: ModelSpec, model_raw: dict[str, Any], train: TrainCo
 def model_training_identity(name: str, params: dict) -> dict[str, Any]:
     """:func:`training_identity` of model ``name`` of ``params`` (what ``check`` plans)."""
     spec = load_models(params)[name]
-    return training_identity(spec, model_section(spec, params, name), train_config(spec, params, name), params)
+    model_raw = model_section(spec, params, name) if "model" in params else None  # a study without one trains nothing
+    return training_identity(spec, model_raw, train_config(spec, params, name), params)
 
 
 def plan_training(plan: dict[str, Any], params: str | Path | dict) -> dict[str, Any]:
