@@ -101,7 +101,10 @@ def hand_over(module_name: str) -> None:
     """
     if module_name != "__main__" or _in_worker or not enabled():
         return
-    path = socket_path()
+    try:
+        path = socket_path()
+    except OSError:  # no folder for the socket: run here
+        return
     status = _run_in_server(path, Path(sys.argv[0]).resolve())
     if status is None:
         start_server(path)
