@@ -21,6 +21,8 @@ import hashlib
 from functools import cache
 from pathlib import Path
 
+from m3tr.errors import InputError
+
 PACKAGE = "m3tr"
 #: The folder that holds the ``m3tr`` package (the repository).
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +59,10 @@ def _type_checking_nodes(tree: ast.AST) -> set[int]:
 
 def direct_imports(path: Path, root: Path = ROOT) -> set[str]:
     """The project modules ``path`` imports (dotted names, each one a file of the project)."""
-    tree = ast.parse(path.read_text(), filename=str(path))
+    try:
+        tree = ast.parse(path.read_text(), filename=str(path))
+    except SyntaxError as err:
+        raise InputError(f"{path}:{err.lineno}: not valid Python: {err.msg}") from err
     skip = _type_checking_nodes(tree)
     here = _module_name(path, root) if path.resolve().is_relative_to(root / PACKAGE) else ""
     names: set[str] = set()

@@ -19,7 +19,7 @@ hand_over(__name__)  # run in the warm stage process when one is up (m3tr/warm.p
 import json
 import logging
 
-from m3tr.errors import run_main
+from m3tr.errors import MissingFileError, run_main
 from m3tr.imports import manifest
 from m3tr.io import write_json
 from m3tr.stages import parse_stage_args, stage_parser
@@ -28,13 +28,17 @@ from m3tr.stages import parse_stage_args, stage_parser
 def main(argv: list[str] | None = None) -> int:
     parser = stage_parser(__doc__, stages="the folder of the stage scripts", out="the folder of the manifests to write")
     args = parse_stage_args(parser, argv)
-    args.out.mkdir(parents=True, exist_ok=True)
     scripts = sorted(args.stages.glob("*.py"))
+    if not scripts:
+        raise MissingFileError(f"{args.stages}: no stage scripts (stages/*.py) there")
     root = args.stages.resolve().parent  # the repository (or experiment workspace) of the scripts
+    contents = {script: {"script": f"{args.stages.name}/{script.name}", "files": manifest(script, root)}
+                for script in scripts}  # every script read before anything is written
+    args.out.mkdir(parents=True, exist_ok=True)
     written = 0
     for script in scripts:
         path = args.out / f"{script.stem}.json"
-        content = {"script": f"{args.stages.name}/{script.name}", "files": manifest(script, root)}
+        content = contents[script]
         try:
             unchanged = json.loads(path.read_text()) == content
         except (OSError, ValueError):

@@ -98,7 +98,11 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
     plans = tmp / "plan"  # what the check stage writes for the study's models
     write_plan(check_study(REPO / "params.yaml", ["av2", "nuscenes"]), tmp / "study_plan.json", plans)
     model = lambda name: ["--model", name, "--model-plan", str(plans / f"{name}.json")]  # noqa: E731
+    (tmp / "badstages").mkdir()
+    (tmp / "badstages" / "broken.py").write_text("def broken(:\n")
     return {
+        "code": ([stage("code"), "--stages", str(tmp / "badstages"), "--out", str(tmp / "code")],
+                 "broken.py:1: not valid Python"),
         "check": ([stage("check"), "--params", str(_params(tmp, models=models)), "--out", str(tmp / "plan.json"),
                    "--model-plans", str(tmp / "plans")], "models.maptrv2.regime: 'oracle' is not allowed"),
         "generate": ([stage("generate"), "--params", str(_params(tmp, generate__workers=0)), "--out", str(tmp / "g"),
@@ -162,7 +166,7 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, str]]
     return out
 
 
-COMMANDS = ["check", "generate", "convert_labels", "generate_nuscenes", "convert_labels_nuscenes", "split", "scenarios",
+COMMANDS = ["code", "check", "generate", "convert_labels", "generate_nuscenes", "convert_labels_nuscenes", "split", "scenarios",
             "base", "train", "predict", "evaluate", "tables", "complete", "m3tr evaluate", "m3tr show", "m3tr profile",
             "m3tr seeds", "m3tr complete"]
 
