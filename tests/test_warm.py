@@ -121,7 +121,7 @@ def test_killing_the_script_kills_its_run(setup):
     script, env, _ = setup
     proc = subprocess.Popen([sys.executable, str(script), "--sleep"], env=env, stdout=subprocess.PIPE, text=True)
     info = json.loads(proc.stdout.readline())
-    assert info["warm"] is True and not _gone(info["pid"])
+    assert info["warm"] is True and not _gone(info["pid"], within_s=0.2)
     proc.kill()
     proc.wait(timeout=30)
     assert _gone(info["pid"])
