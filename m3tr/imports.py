@@ -37,7 +37,8 @@ def module_file(module: str, root: Path = ROOT) -> Path | None:
     return None
 
 
-def _module_name(path: Path, root: Path) -> str:
+def module_name(path: Path, root: Path = ROOT) -> str:
+    """The dotted name of a project file (``m3tr/a/b.py`` or ``m3tr/a/b/__init__.py`` -> ``m3tr.a.b``)."""
     rel = path.resolve().relative_to(root).with_suffix("")
     parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
     return ".".join(parts)
@@ -64,7 +65,7 @@ def direct_imports(path: Path, root: Path = ROOT) -> set[str]:
     except SyntaxError as err:
         raise InputError(f"{path}:{err.lineno}: not valid Python: {err.msg}") from err
     skip = _type_checking_nodes(tree)
-    here = _module_name(path, root) if path.resolve().is_relative_to(root / PACKAGE) else ""
+    here = module_name(path, root) if path.resolve().is_relative_to(root / PACKAGE) else ""
     names: set[str] = set()
     for node in ast.walk(tree):
         if id(node) in skip:

@@ -29,6 +29,7 @@ This module imports only the standard library: the client side costs a few milli
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -139,10 +140,9 @@ def _run_in_server(path: Path, script: Path) -> int | None:
 
 
 def _send(sock: socket.socket, text: str) -> None:
-    try:
+    """Send ``text``; a peer that has gone (the script or its run ended) needs no message."""
+    with contextlib.suppress(OSError):
         sock.sendall(text.encode())
-    except OSError:
-        pass
 
 
 def _read_line(sock: socket.socket) -> str:
@@ -157,21 +157,18 @@ def _read_line(sock: socket.socket) -> str:
 
 
 def start_server(path: Path) -> None:
-    """Start a server for ``path`` in the background (its own session, no terminal), importing
-    m3tr from where this script does (this ``sys.path``)."""
+    """Start a server for ``path`` in the background (no terminal), importing m3tr from where
+    this script does (this ``sys.path``). It gets its own process group (a Ctrl-C of
+    ``dvc repro`` is not for it) in the script's session: a new session would be a scheduling
+    group of its own, where its idle priority while it preloads would not yield to the stages.
+    If it cannot be started, the scripts run cold."""
     env = {k: v for k, v in os.environ.items() if k != ENV_SWITCH}
     code = ("import sys, json; sys.path[:] = json.loads(sys.argv[1]); "
             "from m3tr.warm import serve; serve(sys.argv[2])")
-    try:
-        with open(path.with_name("server.log"), "ab") as log:
-            # its own process group (a Ctrl-C of dvc repro is not for it) in the same session:
-            # a new session would be a scheduling group of its own, where its idle priority
-            # while it preloads would not yield to the stages
-            subprocess.Popen([sys.executable, "-c", code, json.dumps(sys.path[1:]), str(path)], env=env,
-                             stdin=subprocess.DEVNULL, stdout=log, stderr=log, process_group=0,
-                             close_fds=True, cwd=path.parent)
-    except OSError:
-        pass
+    with contextlib.suppress(OSError), open(path.with_name("server.log"), "ab") as log:
+        subprocess.Popen([sys.executable, "-c", code, json.dumps(sys.path[1:]), str(path)], env=env,
+                         stdin=subprocess.DEVNULL, stdout=log, stderr=log, process_group=0,
+                         close_fds=True, cwd=path.parent)
 
 
 # ---- the server -----------------------------------------------------------------------------
@@ -335,11 +332,9 @@ def serve(path: str | Path) -> None:
     finally:
         listener.close()
         lock.close()
-        try:
+        with contextlib.suppress(OSError):  # gone already, or replaced by a newer server's socket
             if path.stat().st_ino == inode:
                 path.unlink()
-        except OSError:
-            pass
 
 
 def _supervise(conn: socket.socket, fds: list[int], request: dict) -> None:
@@ -429,8 +424,6 @@ def _run_script(fds: list[int], request: dict) -> None:
         atexit._run_exitfuncs()  # then the exit handlers
     finally:
         for stream in (sys.stdout, sys.stderr):
-            try:
+            with contextlib.suppress(Exception):  # a closed pipe: the status still goes back
                 stream.flush()
-            except Exception:
-                pass
         os._exit(code)

@@ -80,7 +80,7 @@ def _manifest(script: Path) -> dict[str, str]:
 
 def test_deps_cover_every_module_a_stage_imports():
     """Each stage depends on its script's manifest (or the code itself), and the manifest lists the
-    script and every module it imports, by this test's own reading of the source."""
+    script and every module it imports (``tests/import_graph.py``: the ``ast`` reader of ``m3tr.imports``)."""
     missing = {}
     for name, stage in stages().items():
         script = _script(stage["cmd"])

@@ -7,6 +7,7 @@ stages of other tests start."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -61,10 +62,8 @@ def setup(tmp_path_factory):
     assert "warm server" in _log(root), _log(root)
     yield script, env, root
     for pid in _server_pids(root):
-        try:
+        with contextlib.suppress(ProcessLookupError):  # a server that stepped aside has exited
             os.kill(pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
 
 
 def _log(root: Path) -> str:

@@ -56,8 +56,10 @@ def lazy_njit(**options: Any) -> Callable[[Callable], LazyKernel]:
 
 def load_cached() -> int:
     """Load every compiled version of every kernel that numba's on-disk cache holds; return how
-    many. The warm stage server (:mod:`m3tr.warm`) calls it once, so that the stages it forks
-    find them loaded (about 0.5 s of every evaluation's start-up). Reads numba's cache index,
+    many. The warm stage server (:mod:`m3tr.warm`) calls it when it starts and after each
+    stage it forks (a fresh clone's first evaluation compiles and caches them), so that the
+    stages it forks find them loaded (about 0.5 s of every evaluation's start-up); a version
+    already loaded costs a dictionary lookup. Reads numba's cache index,
     a private structure: a kernel whose index cannot be read is simply left to its first call.
     """
     loaded = 0

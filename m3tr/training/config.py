@@ -333,8 +333,8 @@ def training_identity(spec: ModelSpec, model_raw: dict[str, Any] | None, train: 
     The ``check`` stage writes it into each model's plan file (``training``), which is what
     ``train@<model>`` depends on instead of the ``model:``, ``train:``, ``base:`` and
     ``evaluate:`` sections: the plan changes only when the model's own training does, and
-    ``dvc.lock`` holds one hash per model instead of a copy of those sections (a lock 30 %
-    smaller, which DVC rewrites after every stage). The training's resume fingerprint
+    ``dvc.lock`` holds one hash per model instead of a copy of those sections (the tiny
+    study's lock a fifth shorter; DVC rewrites the whole lock after every stage). The training's resume fingerprint
     hashes the same mapping (:func:`m3tr.training.pipeline.fingerprint`).
     """
     evaluate = params.get("evaluate")
@@ -345,9 +345,10 @@ def training_identity(spec: ModelSpec, model_raw: dict[str, Any] | None, train: 
                                  sort_keys=True, default=str))
 
 
-def model_training_identity(name: str, params: dict) -> dict[str, Any]:
-    """:func:`training_identity` of model ``name`` of ``params`` (what ``check`` plans)."""
-    spec = load_models(params)[name]
+def model_training_identity(name: str, params: dict, spec: ModelSpec | None = None) -> dict[str, Any]:
+    """:func:`training_identity` of model ``name`` of ``params`` (what ``check`` plans); ``spec``:
+    its parsed ``models:`` entry, if the caller has it."""
+    spec = spec or load_models(params)[name]
     model_raw = model_section(spec, params, name) if "model" in params else None  # a study without one trains nothing
     return training_identity(spec, model_raw, train_config(spec, params, name), params)
 
@@ -356,8 +357,9 @@ def plan_training(plan: dict[str, Any], params: str | Path | dict) -> dict[str, 
     """The plan of :func:`m3tr.study.check_study` with each model's :func:`training_identity`
     added (``training``)."""
     data = params if isinstance(params, dict) else load_yaml(params)
+    specs = load_models(data)
     for name, entry in plan["models"].items():
-        entry["training"] = model_training_identity(name, data)
+        entry["training"] = model_training_identity(name, data, specs[name])
     return plan
 
 

@@ -193,6 +193,8 @@ def build_train_set(job: Job, tables: MapTables) -> MapDataset:
 _CODE_ROOT = Path(__file__).resolve().parents[1]
 _CODE_FILES = ("model", "training", "evaluation", "losses.py", "matching.py", "geometry.py", "datasets/av2.py",
                "datasets/nuscenes.py", "datasets/sensors.py", "study.py", "schema.py", "config.py", "constants.py")
+
+
 def code_fingerprint() -> str:
     """MD5 over the sources that define the computation: a checkpoint written by other code
     (e.g. before a change to the model) is not resumed."""
