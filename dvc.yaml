@@ -294,6 +294,57 @@ stages:
       metrics:
         - metrics/completion/${item}.json:
             cache: false
+  # Stale map priors (m3tr/changes/stale.py), per dataset of stale.datasets (AV2 layout; [] for none):
+  # every log of stale.split gets its map as it
+  # was before the road changed (shifted and re-typed dividers, crossings removed and added, an
+  # added lane, a moved road edge), with the changes as ground truth; the sensors see the true map.
+  stale:
+    foreach: ${stale.datasets}
+    do:
+      cmd: python stages/stale.py --dataset ${item} --data data --out data/stale/${item} --summary data/stale/${item}_summary.json
+      deps:
+        - reports/code/stale.json
+        - data/labels/${item}/samples.parquet
+        - data/labels/${item}/sensors.parquet
+        - data/split/${item}/sample_splits.parquet
+      params:
+        - stale
+        - datasets.${item}.root
+      outs:
+        - data/stale/${item}
+      metrics:
+        - data/stale/${item}_summary.json:
+            cache: false
+  # Change detection on the stale priors per model of changes.models (m3tr/changes): each prior
+  # element of each sample scored for being outdated by the model's prior queries and by the
+  # prior-free baseline (changes.baseline); AP per change type with paired intervals. `tables`
+  # reads metrics/changes/ and the figure it names (through the metrics dep).
+  changes:
+    foreach: ${changes.models}
+    do:
+      cmd: >-
+        python stages/changes.py --model ${item} --model-plan reports/plan/${item}.json --data data --models models
+        --stale data/stale/av2 --out changes --metrics metrics/changes
+      deps:
+        - reports/code/changes.json
+        - reports/plan/${item}.json
+        - models/${item}
+        - models/${changes.baseline}
+        - data/stale/av2
+        - data/labels/av2/samples.parquet
+        - data/labels/av2/sensors.parquet
+        - data/split/av2/sample_splits.parquet
+      params:
+        - changes
+        - stale
+        - labels
+        - evaluate
+        - datasets.av2.root
+      outs:
+        - changes/${item}
+      metrics:
+        - metrics/changes/${item}.json:
+            cache: false
   # The paper's six tables, the figures, reports/index.html and the study's MLflow parent
   # run(s), after writing to MLflow the training runs recorded under models/ (train.mlflow:
   # tables). Reads the plan (which model plays which row), every metrics file (metrics/), the

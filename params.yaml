@@ -442,3 +442,37 @@ complete:
     min_seen_m: 5.0            # a sample saw an element when its patch holds this much of it
   drivable_outline: auto       # Lanelet2 priors: drivable-area outline as boundary (auto: maps without road_border)
   device: auto
+
+# Stale priors (`stale@<dataset>`, m3tr/changes/config.py: StaleConfig): every log of `split` of
+# each AV2-layout dataset of `datasets` gets its map as it was before the road changed, with the
+# changes as ground truth (data/stale/<dataset>/<log_id>/<map file>, .../changes.parquet;
+# docs/completion.md). The sensors see the true map. changes@<model> reads av2's.
+stale:
+  datasets: [av2]              # [] for none (e.g. a study without an AV2-layout dataset; then changes.models: [])
+  split: val
+  seed: 0
+  rates:                       # chance that each candidate (within near_m of the trajectory) changes
+    divider_shifted: 0.2       # re-striped to one side: the prior has the old position
+    divider_type_changed: 0.2  # white dashed <-> solid: the prior has the old type
+    crossing_removed: 0.5      # the prior still has a crossing the road lost (candidates: lane-segment middles clear of crossings)
+    crossing_added: 0.2        # the prior lacks a new crossing
+    lane_added: 0.2            # the prior lacks a lane added at a road's right edge
+    boundary_moved: 0.2        # a road-edge stretch moved: the prior has the old edge
+  near_m: 20.0
+  shift_m: [0.5, 2.0]          # divider shift (at most 40 % of its narrower lane) and road-edge move
+  stretch_m: 30.0              # length of a moved road-edge stretch (tapered to zero at its ends)
+  crossing_width_m: 4.0
+  min_spacing_m: 15.0          # changes of a log this far apart (each outdated element has one cause)
+
+# Change detection on the stale priors (`changes@<model>`, m3tr/changes/config.py: ChangesConfig):
+# every prior element scored for being outdated by the prior model's own queries and by a
+# prior-free baseline; AP per change type with paired bootstrap intervals (evaluate.bootstrap_*).
+changes:
+  models: [m3tr_generalist]    # prior models scored, one changes@<model> stage each ([] for none)
+  baseline: maptrv2            # prior-free model: its predictions' disagreement with the prior
+  displacement_scale_m: 1.0    # score = 1 - p * exp(-d / scale): d the Chamfer distance to the prior element
+  threshold: 0.5               # outdated score at which an element is judged outdated
+  outdated_m: 0.25             # truth: a prior element with a point this far from every true element of its class
+  attribution_m: 3.0           # an outdated element's change: the nearest within this distance (else other)
+  point_spacing_m: 0.5
+  device: auto

@@ -438,6 +438,8 @@ SECTIONS: dict[str, str] = {
     "models": "m3tr.study.ModelSpec (one per model)",
     "tables": "m3tr.reports.config.TablesConfig",
     "complete": "m3tr.completion.config.CompleteConfig",
+    "stale": "m3tr.changes.config.StaleConfig",
+    "changes": "m3tr.changes.config.ChangesConfig",
 }
 
 

@@ -84,3 +84,21 @@ def check_classes(names, where: str) -> list[str]:
     if unknown:
         raise FieldError(where, f"unknown class(es) {unknown}; known: {list(CLASSES)}")
     return names
+
+
+#: Map changes, named by what happened on the road (the stale prior still shows the road before).
+CHANGE_TYPES: tuple[str, ...] = (
+    "divider_shifted",       # a divider re-striped to one side: the prior has the old position
+    "divider_type_changed",  # a white divider turned dashed <-> solid: the prior has the old type
+    "crossing_removed",      # a crossing was removed: the prior still has it
+    "crossing_added",        # a crossing was painted: the prior lacks it
+    "lane_added",            # a lane added at a road's right edge: the prior lacks it
+    "boundary_moved",        # a stretch of road edge moved: the prior has the old edge
+)
+
+#: Changes whose outdated prior element is in the prior (the rest leave a gap in it instead).
+CHANGES_IN_PRIOR: tuple[str, ...] = ("divider_shifted", "divider_type_changed", "crossing_removed", "lane_added",
+                                     "boundary_moved")
+
+#: ``change_type`` of a prior element: a change type, ``none`` (current) or ``other`` (outdated, no change near).
+ELEMENT_CHANGE_TYPES: tuple[str, ...] = (*CHANGE_TYPES, "none", "other")

@@ -13,7 +13,10 @@
 | ``predictions`` | predicted element | ``evaluate`` (or any user's model) |
 | ``local_maps`` | element of a sample's completed local map | ``m3tr complete`` |
 | ``completed_map`` | element of a log's merged, completed map | ``m3tr complete`` |
+| ``prior_changes`` | prior element of a sample, its outdated score and decision | ``m3tr complete --detect-changes`` |
 | ``bootstrap`` | scenario x metric x bootstrap resample | ``evaluate`` |
+| ``map_changes`` | change of a log's map (stale prior vs true map) | ``stale`` |
+| ``change_elements`` | prior element of a sample, with its outdated scores and truth | ``changes`` |
 
 Conventions:
 
@@ -59,7 +62,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from m3tr.constants import CLASSES, DECODINGS, SCENARIOS, SPLITS, Decoding
+from m3tr.constants import CHANGE_TYPES, CLASSES, DECODINGS, ELEMENT_CHANGE_TYPES, SCENARIOS, SPLITS, Decoding
 from m3tr.errors import MissingFileError, SchemaError
 from m3tr.io import atomic_path
 
@@ -206,6 +209,54 @@ BOOTSTRAP = pa.schema(
     ]
 )
 
+#: One row per prior element of a sample of ``m3tr complete --detect-changes``: its outdated
+#: score (NaN: not scored) and decision (``change``: outdated, current, dropped, not_scored).
+PRIOR_CHANGES = pa.schema(
+    [
+        ("sample_id", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("cls", pa.string()),
+        ("points", POINTS_TYPE),
+        ("closed", pa.bool_()),
+        ("lanelet_ids", ID_LIST_TYPE),
+        ("change_score", pa.float32()),
+        ("change", pa.string()),
+    ]
+)
+
+#: One row per change of a log's map (:class:`m3tr.changes.stale.MapChange`); points in the
+#: city frame, z = 0 (``prior_points``: as the stale prior has it, ``true_points``: as the road).
+MAP_CHANGES = pa.schema(
+    [
+        ("log_id", pa.string()),
+        ("change_id", pa.string()),
+        ("change_type", pa.string()),
+        ("av2_ids", ID_LIST_TYPE),
+        ("offset_m", pa.float64()),
+        ("detail", pa.string()),
+        ("prior_points", POINTS_TYPE),
+        ("true_points", POINTS_TYPE),
+    ]
+)
+
+#: One row per prior element of an evaluated sample (:mod:`m3tr.changes.stage`): ``element``
+#: its index among the sample's prior elements, ``change_type`` ``none`` (current), a change
+#: type or ``other``; scores NaN where the element was not scored (beyond the queries).
+CHANGE_ELEMENTS = pa.schema(
+    [
+        ("log_id", pa.string()),
+        ("sample_id", pa.string()),
+        ("element", pa.int32()),
+        ("cls", pa.string()),
+        ("outdated", pa.bool_()),
+        ("change_type", pa.string()),
+        ("change_id", pa.string()),
+        ("distance_m", pa.float64()),
+        ("score_model", pa.float64()),
+        ("score_baseline", pa.float64()),
+    ]
+)
+
 TABLES: dict[str, pa.Schema] = {
     "samples": SAMPLES,
     "instances": INSTANCES,
@@ -219,6 +270,9 @@ TABLES: dict[str, pa.Schema] = {
     "local_maps": LOCAL_MAPS,
     "completed_map": COMPLETED_MAP,
     "bootstrap": BOOTSTRAP,
+    "prior_changes": PRIOR_CHANGES,
+    "map_changes": MAP_CHANGES,
+    "change_elements": CHANGE_ELEMENTS,
 }
 
 #: Sources of a completed map's elements.
@@ -232,6 +286,12 @@ _CATEGORIES: dict[str, tuple[str, ...]] = {
     "reason": MASK_SOURCE_REASONS,
     "metric": ("mAP_C", "mAP", "mAP_C_prior_merged"),
     "decoding": DECODINGS,
+}
+#: Categorical columns whose allowed values depend on the table.
+_TABLE_CATEGORIES: dict[tuple[str, str], tuple[str, ...]] = {
+    ("map_changes", "change_type"): CHANGE_TYPES,
+    ("change_elements", "change_type"): ELEMENT_CHANGE_TYPES,
+    ("prior_changes", "change"): ("outdated", "current", "dropped", "not_scored"),
 }
 _SPLIT_VALUES = SPLITS + ("drop",)
 
@@ -258,6 +318,9 @@ def _check(table: pa.Table, name: str, where: str) -> pa.Table:
         raise SchemaError(f"{where}: {name} table does not cast to its schema: {err}") from err
     for column, allowed in _CATEGORIES.items():
         if column in schema.names:
+            _check_values(table, column, allowed, name, where)
+    for (table_name, column), allowed in _TABLE_CATEGORIES.items():
+        if table_name == name:
             _check_values(table, column, allowed, name, where)
     if "split" in schema.names:
         _check_values(table, "split", _SPLIT_VALUES, name, where)

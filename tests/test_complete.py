@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from m3tr.changes.detect import Detection
 from m3tr.cli import main
 from m3tr.completion.cli import add_arguments, run
 from m3tr.completion.config import DropSpec
@@ -382,3 +383,49 @@ def test_an_outdated_linestring_is_removed_unless_a_kept_lanelet_needs_it():
     assert max(int(ls.id) for ls in updated.lineStringLayer) > 7
     with pytest.raises(ValueError, match="update mode"):
         updated_lanelet_map(prior, outdated, [], "delete")
+
+
+def _detect(world, out, *extra):
+    return main(["complete", "--model", str(world["model"]), "--log", str(world["log"]), "--map", str(world["map"]),
+                 "--drop-classes", "centerline", "--out", str(out), "--no-progress", "--min-score", "0.0",
+                 "--params", str(world["params"]), "--detect-changes", *extra])
+
+
+@pytest.mark.parametrize("threshold", ["0.0", "0.5", "1.0"])
+def test_detect_changes_scores_every_kept_element_and_drops_those_over_the_threshold(world, tmp_path, capsys, threshold):
+    out = tmp_path / "out"
+    assert _detect(world, out, "--change-threshold", threshold) == 0
+    assert {"prior_changes.parquet", "changes.geojson"} <= {p.name for p in out.iterdir()}
+    rows = read_table(out / "prior_changes.parquet", "prior_changes").to_pylist()
+    t = float(threshold)
+    for r in rows:
+        if r["cls"] == "centerline":
+            assert r["change"] == "dropped"  # the user's drop comes first and is not scored
+        else:
+            assert r["change"] == ("outdated" if r["change_score"] >= t else "current"), r
+            assert 0.0 <= r["change_score"] <= 1.0
+    summary = json.loads((out / "summary.json").read_text())
+    outdated = sum(r["change"] == "outdated" for r in rows)
+    assert summary["changes"]["outdated"] == outdated
+    assert summary["changes"]["scored"] == sum(r["change"] in ("outdated", "current") for r in rows)
+    local = read_table(out / "local_maps.parquet", "local_maps")
+    assert sum(_by(local, "prior").values()) == summary["changes"]["scored"] - outdated  # what is left is given
+    if t == 0.0:
+        assert outdated == summary["changes"]["scored"] > 0
+    if t == 1.0:  # p * exp(-d) > 0: no score reaches 1
+        assert outdated == 0
+    gj = json.loads((out / "completed_map.geojson").read_text())
+    changes = json.loads((out / "changes.geojson").read_text())
+    assert len(changes["features"]) == summary["changes"]["scored"]
+    assert {f["properties"]["m3tr:change"] for f in changes["features"]} <= {"outdated", "current"}
+    assert gj["features"] and f"change detection: {outdated} of" in capsys.readouterr().out
+
+
+def test_detect_changes_needs_a_prior_model_and_the_threshold_needs_detection(world, tmp_path, capsys):
+    code = main(["complete", "--model", str(world["model"]), "--log", str(world["log"]), "--map", str(world["map"]),
+                 "--out", str(tmp_path / "a"), "--no-progress", "--change-threshold", "0.5"])
+    assert code != 0 and "--change-threshold: only with --detect-changes" in capsys.readouterr().err
+    no_prior = _model_dir(world["root"] / "no_prior_model", point_encoder="none")
+    with pytest.raises(CompletionInputError, match="no prior queries"):
+        complete_log(no_prior, world["log"], world["map"], DropSpec(), detection=Detection())
+    assert not (tmp_path / "a").exists()

@@ -153,7 +153,7 @@ def test_paths_are_on_cmd():
     bad = {}
     for name, stage in stages().items():
         on_cmd = [w for w in shlex.split(stage["cmd"]) if "/" in w or w in ("data", "models", "predictions", "metrics",
-                                                                               "bootstrap", "reports", "completion")]
+                                                                               "bootstrap", "reports", "completion", "changes")]
         from_params = _params_values(stage["params"])
         paths = [p for p in stage["deps"] + stage["outs"]
                  if not p.startswith(("m3tr/", "stages/", "reports/code/")) and p not in ("m3tr", "stages")]

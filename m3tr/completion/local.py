@@ -259,12 +259,26 @@ class SamplePrediction:
     points: NDArray[np.float32]  # (Q, P, 3)
     n_prior_given: int
     n_prior_cut: int  # kept prior elements beyond the model's query count (not given)
+    prior_probs: NDArray[np.float32] | None = None  # (n_prior_given, C) class probabilities of the prior queries
+    prior_points: NDArray[np.float32] | None = None  # (n_prior_given, P, 3) their refined elements (ego frame)
+
+
+def _xyz(points: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(..., 3) points: 2D points get z = 0."""
+    if points.shape[-1] == 2:
+        return np.concatenate([points, np.zeros(points.shape[:-1] + (1,), dtype=points.dtype)], axis=-1)
+    return points
 
 
 @torch.no_grad()
 def run_model(model, samples: LogSamples, priors: list[SamplePrior], dataset_kwargs: dict,
               device: torch.device | str = "cpu", progress: bool = True) -> list[SamplePrediction | None]:
-    """Run the model on every defined sample with its kept prior (``None`` for skipped samples)."""
+    """Run the model on every defined sample with its kept prior (``None`` for skipped samples).
+
+    A model with prior queries also gives, per sample, what its prior queries made of the
+    kept prior elements (kept element ``j`` is query ``j``): their class probabilities and
+    refined points (:attr:`SamplePrediction.prior_probs`, :attr:`SamplePrediction.prior_points`).
+    """
     from m3tr.training.data import MapDataset, collate, to_device
 
     cfg = model.cfg
@@ -276,14 +290,19 @@ def run_model(model, samples: LogSamples, priors: list[SamplePrior], dataset_kwa
     for pos in tqdm(range(len(run)), desc=f"complete {samples.log_id[:8]}", unit="sample", disable=not progress):
         s = int(run[pos])
         batch = to_device(collate([dataset[pos]]), device)
-        det = model.postprocess(model(batch))[0]
+        raw = model(batch)
+        det = model.postprocess(raw)[0]
         keep = ~det["from_prior_query"].cpu().numpy()
-        pts = det["points"].float().cpu().numpy()[keep]
-        if pts.shape[-1] == 2:
-            pts = np.concatenate([pts, np.zeros(pts.shape[:-1] + (1,), dtype=pts.dtype)], axis=-1)
+        pts = _xyz(det["points"].float().cpu().numpy()[keep])
         n_kept = int(tables.offsets[s + 1] - tables.offsets[s])
+        n_given = min(n_kept, cfg.num_queries)
+        probs = prior_pts = None
+        if cfg.use_prior:
+            given = model.postprocess_prior(raw)[0]
+            probs = given["probs"].float().cpu().numpy()
+            prior_pts = _xyz(given["points"].float().cpu().numpy())
         out[s] = SamplePrediction(det["labels"].cpu().numpy()[keep], det["scores"].float().cpu().numpy()[keep], pts,
-                                  min(n_kept, cfg.num_queries), max(0, n_kept - cfg.num_queries))
+                                  n_given, max(0, n_kept - cfg.num_queries), probs, prior_pts)
     cut = sum(p.n_prior_cut for p in out if p is not None)
     if cut:
         log.warning("%d kept prior element(s) exceeded the model's %d queries and were not given to it", cut, cfg.num_queries)

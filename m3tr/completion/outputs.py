@@ -16,6 +16,19 @@
                            grey) and merged map side by side
 ``summary.json``           counts, the map's tag report, parameters
 =====================  ==========================================================
+
+With ``--detect-changes`` two more (:data:`CHANGE_OUTPUTS`):
+
+=====================  ==========================================================
+``prior_changes.parquet``  every prior element of every sample with its outdated score and
+                           decision (schema ``prior_changes``, ego frame; ``change``:
+                           ``outdated``, ``current``, ``dropped`` by the user, ``not_scored``)
+``changes.geojson``        the scored prior elements of every sample in the map frame with
+                           ``m3tr:change`` (``outdated`` / ``current``) and ``m3tr:change_score``
+=====================  ==========================================================
+
+The lanelets of the elements judged outdated (centerlines, dividers, crossings: their own
+lanelets) are outdated in ``updated_map.osm`` as the user's ``--drop-ids`` are.
 """
 
 from __future__ import annotations
@@ -169,6 +182,8 @@ def write_figure(result: CompletionResult, path: Path, min_score: float) -> None
 #: The files of a completion folder, in the order of the module docstring.
 OUTPUTS = ("completed_map.parquet", "local_maps.parquet", "completed_map.geojson", "completed_map.osm",
            "updated_map.osm", "completed_map.png", "summary.json")
+#: The files a completion with change detection adds.
+CHANGE_OUTPUTS = ("prior_changes.parquet", "changes.geojson")
 
 
 def is_completion_folder(path: str | os.PathLike) -> bool:
@@ -178,7 +193,7 @@ def is_completion_folder(path: str | os.PathLike) -> bool:
         data = json.loads(summary.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(data, dict) and data.get("outputs") == list(OUTPUTS)
+    return isinstance(data, dict) and data.get("outputs") in (list(OUTPUTS), list(OUTPUTS + CHANGE_OUTPUTS))
 
 
 def nothing_predicted_warnings(summary: dict) -> list[str]:
@@ -215,7 +230,81 @@ def updated_map(result: CompletionResult, rows: list, mode: str = "remove"):
     defined = [p for p in result.priors if p.defined]
     outdated.lanelets |= scenario_lanelets(drop.scenario, [p.labels.ego_lane_lanelet_ids or () for p in defined],
                                            [p.labels.ego_road_lanelet_ids or () for p in defined])
+    outdated.lanelets |= detected_lanelets(result)
     return updated_lanelet_map(lmap, outdated, rows, mode)
+
+
+def change_decisions(result: CompletionResult, sample: int) -> list[str]:
+    """Per prior element of a sample: ``outdated``, ``current``, ``dropped`` (by the user) or ``not_scored``."""
+    pr, scores = result.priors[sample], result.change_scores[sample]
+    user = result.user_dropped[sample]
+    out = []
+    for k in range(len(pr.labels.instances)):
+        if user[k]:
+            out.append("dropped")
+        elif not np.isfinite(scores[k]):
+            out.append("not_scored")
+        else:
+            out.append("outdated" if pr.dropped[k] else "current")
+    return out
+
+
+def detected_lanelets(result: CompletionResult) -> set[int]:
+    """The own lanelets of the elements judged outdated (not boundaries: they list the lanelets beside them)."""
+    if result.change_scores is None:
+        return set()
+    ids: set[int] = set()
+    for s, pr in enumerate(result.priors):
+        for inst, decision in zip(pr.labels.instances, change_decisions(result, s)):
+            if decision == "outdated" and inst.cls != "boundary":
+                ids |= {int(i) for i in inst.lanelet_ids}
+    return ids
+
+
+def prior_changes_table(result: CompletionResult) -> pa.Table:
+    """The ``prior_changes`` rows: every prior element of every sample with its score and decision."""
+    rows = {k: [] for k in ("sample_id", "timestamp_ns", "cls", "points", "closed", "lanelet_ids", "change_score", "change")}
+    for s, (sid, ts, pr) in enumerate(zip(result.samples.sample_ids, result.samples.timestamps_ns.tolist(), result.priors)):
+        for inst, score, decision in zip(pr.labels.instances, result.change_scores[s], change_decisions(result, s)):
+            for key, value in zip(rows, (sid, ts, inst.cls, inst.points, inst.closed, list(inst.lanelet_ids),
+                                         float(score), decision)):
+                rows[key].append(value)
+    return pa.table({
+        "sample_id": pa.array(rows["sample_id"], pa.string()),
+        "timestamp_ns": pa.array(rows["timestamp_ns"], pa.int64()),
+        "cls": pa.array(rows["cls"], pa.string()),
+        "points": _points_array(rows["points"]),
+        "closed": pa.array(rows["closed"], pa.bool_()),
+        "lanelet_ids": pa.array(rows["lanelet_ids"], pa.list_(pa.int64())),
+        "change_score": pa.array(rows["change_score"], pa.float32()),
+        "change": pa.array(rows["change"], pa.string()),
+    })
+
+
+def changes_geojson(result: CompletionResult, origin: GeoOrigin | None) -> dict:
+    """The scored prior elements of every sample (map frame) with ``m3tr:change`` and ``m3tr:change_score``."""
+    from m3tr.geometry import transform_points
+
+    features = []
+    for s, (sid, pose, pr) in enumerate(zip(result.samples.sample_ids, result.samples.city_from_ego, result.priors)):
+        for inst, score, decision in zip(pr.labels.instances, result.change_scores[s], change_decisions(result, s)):
+            if decision not in ("outdated", "current"):
+                continue
+            pts = transform_points(pose, inst.points)
+            xy = origin.to_wgs84(pts[:, :2]) if origin is not None else pts[:, :2]
+            coords = np.column_stack([xy, pts[:, 2]]).round(9 if origin is not None else 4).tolist()
+            geometry = ({"type": "Polygon", "coordinates": [coords + coords[:1]]} if inst.closed
+                        else {"type": "LineString", "coordinates": coords})
+            features.append({"type": "Feature", "id": len(features), "geometry": geometry,
+                             "properties": {"cls": inst.cls, "sample_id": sid, "m3tr:change": decision,
+                                            "m3tr:change_score": round(float(score), 4),
+                                            "lanelet_ids": [int(i) for i in inst.lanelet_ids]}})
+    out: dict = {"type": "FeatureCollection", "features": features}
+    if origin is None:
+        out["m3tr:frame"] = "map (metres, x east, y north; no geographic origin given)"
+    else:
+        out["m3tr:origin"] = [origin.lat_deg, origin.lon_deg]
+    return out
 
 
 def write_completion(result: CompletionResult, out_dir: str | os.PathLike, min_score: float = DEFAULT_MIN_SCORE,
@@ -239,6 +328,10 @@ def write_completion(result: CompletionResult, out_dir: str | os.PathLike, min_s
         write_figure(result, tmp / "completed_map.png", min_score)
         summary = dict(result.summary)
         summary["outputs"] = list(OUTPUTS)
+        if result.change_scores is not None:
+            write_table(prior_changes_table(result), tmp / "prior_changes.parquet", "prior_changes")
+            write_json(tmp / "changes.geojson", changes_geojson(result, result.prior.origin), indent=None)
+            summary["outputs"] += list(CHANGE_OUTPUTS)
         summary["osm"] = {"min_score": min_score, "elements": len(osm_elements), "origin": list(
             (osm_origin(result).lat_deg, osm_origin(result).lon_deg))}
         summary["warnings"] = nothing_predicted_warnings(summary)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from m3tr.changes.detect import Detection, detect_outdated
 from m3tr.completion.config import DropSpec
 from m3tr.completion.local import (
     CompletionInputError,
@@ -71,6 +72,8 @@ class CompletionResult:
     drop: DropSpec
     patches: list = field(default_factory=list)
     summary: dict = field(default_factory=dict)
+    change_scores: list | None = None  # per sample, the outdated score of each prior element (--detect-changes)
+    user_dropped: list | None = None  # per sample, what the user's drop left out (before detection)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -123,6 +126,7 @@ def complete_log(
     drivable_outline: str = "auto",
     device: str = "auto",
     progress: bool = True,
+    detection: Detection | None = None,
 ) -> CompletionResult:
     """Complete the map prior of one log (module docstring).
 
@@ -138,6 +142,9 @@ def complete_log(
         drivable_outline: Lanelet2 priors, see :func:`m3tr.maps.lanelet2_osm.elements_from_lanelet_map`.
         device: ``auto``, ``cpu`` or ``cuda``.
         progress: a progress bar over the samples.
+        detection: judge the kept prior elements with the model's own prior queries first
+            (:func:`m3tr.changes.detect.detect_outdated`) and drop the outdated ones too:
+            the model runs twice, the second time with what is left.
 
     Raises:
         MissingFileError: the model, log or map is missing.
@@ -160,13 +167,27 @@ def complete_log(
         log.warning("model %s has no prior queries (%s): the prior is not given to it", model_dir, model.cfg.point_encoder)
     from m3tr.training.pipeline import dataset_kwargs
 
+    change_scores = user_dropped = None
+    if detection is not None:
+        if not model.cfg.use_prior:
+            raise CompletionInputError(f"--detect-changes: model {model_dir} has no prior queries "
+                                       f"({model.cfg.point_encoder}); only a prior model can judge the prior")
+        user_dropped = [p.dropped.copy() for p in priors]
+        first = run_model(model, samples, priors, dataset_kwargs(model.cfg), dev, progress)
+        priors, change_scores = detect_outdated(priors, first, model.cfg.num_points, model.cfg.point_dims, detection)
+        log.info("change detection: %d of %d scored prior elements judged outdated (threshold %g)",
+                 sum(int(np.nansum(s >= detection.threshold)) for s in change_scores),
+                 sum(int(np.isfinite(s).sum()) for s in change_scores), detection.threshold)
     preds = run_model(model, samples, priors, dataset_kwargs(model.cfg), dev, progress)
     patches = [patch_polygon(p, labels.patch.x_range_m, labels.patch.y_range_m) for p in samples.city_from_ego]
     pieces, dropped_pieces = _pieces(samples, priors, preds)
     merged = merge_pieces(pieces, patches, merge)
     dropped = merge_pieces(dropped_pieces, patches, merge)
-    result = CompletionResult(samples, priors, preds, merged, dropped, prior, Path(model_dir), drop, patches)
+    result = CompletionResult(samples, priors, preds, merged, dropped, prior, Path(model_dir), drop, patches,
+                              change_scores=change_scores, user_dropped=user_dropped)
     result.summary = _summary(result, pieces, dropped_pieces, labels, merge, time.perf_counter() - t0)
+    if detection is not None:
+        result.summary["changes"] = _change_summary(result, detection)
     log.info("%s: %d samples, merged %s", samples.log_id, len(samples), result.summary["merged"]["by_source"])
     return result
 
@@ -203,3 +224,16 @@ def _summary(result: CompletionResult, pieces, dropped_pieces, labels, merge, se
         "params": {"labels": to_dict(labels), "merge": to_dict(merge)},
         "seconds": round(seconds, 2),
     }
+
+
+def _change_summary(result: CompletionResult, detection: Detection) -> dict:
+    by_class = Counter()
+    scored = outdated = 0
+    for pr, s in zip(result.priors, result.change_scores):
+        finite = np.isfinite(s)
+        scored += int(finite.sum())
+        hit = finite & (np.nan_to_num(s, nan=-1.0) >= detection.threshold)
+        outdated += int(hit.sum())
+        by_class.update(inst.cls for inst, h in zip(pr.labels.instances, hit) if h)
+    return {"threshold": detection.threshold, "displacement_scale_m": detection.displacement_scale_m,
+            "scored": scored, "outdated": outdated, "outdated_by_class": {c: int(by_class.get(c, 0)) for c in CLASSES}}

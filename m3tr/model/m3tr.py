@@ -147,6 +147,22 @@ class M3TR(nn.Module):
         return result
 
     @torch.no_grad()
+    def postprocess_prior(self, outputs: dict) -> list[dict]:
+        """What the prior queries made of their prior elements (prior element ``j`` is O2O query ``j``).
+
+        Returns:
+            Per sample ``{"probs" (n, C) float, "points" (n, P, D) metres (ego frame)}`` for its
+            ``n`` prior queries, in prior order: every class's probability and the refined element.
+        """
+        prob = outputs["pred_logits"].sigmoid()
+        points = denormalize_points(outputs["pred_points"], self.cfg.pc_range_m)
+        result = []
+        for i in range(len(prob)):
+            n = int(outputs["is_prior_query"][i].sum())
+            result.append({"probs": prob[i, :n], "points": points[i, :n]})
+        return result
+
+    @torch.no_grad()
     def postprocess_topk(self, outputs: dict, max_num: int) -> list[dict]:
         """Top-k decoding over query x class scores (MapTRv2's ``MapTRNMSFreeCoder``).
 

@@ -38,6 +38,7 @@ from m3tr.errors import ConfigError, InputError, MissingFileError
 from m3tr.formatting import percent_metrics
 from m3tr.io import atomic_dir, read_json, write_text
 from m3tr.reports import figures as F
+from m3tr.reports.changes import changes_section
 from m3tr.reports.completion import completion_section
 from m3tr.reports.config import TablesConfig
 from m3tr.reports.html import Figure, render_report
@@ -461,6 +462,9 @@ def write_report(results: StudyResults, cfg: TablesConfig, paths: ReportPaths = 
     completion_table, completion_figures = completion_section(paths.metrics / "completion")
     if completion_table is not None:
         tables.append(completion_table)
+    changes_table, changes_figures = changes_section(paths.metrics / "changes")
+    if changes_table is not None:
+        tables.append(changes_table)
     write_tables(tables, paths.tables)
     if results.ladder is not None:
         from m3tr.reports.ladder_summary import ladder_markdown
@@ -479,6 +483,7 @@ def write_report(results: StudyResults, cfg: TablesConfig, paths: ReportPaths = 
     figures = [dataclasses.replace(f, path=paths.figures / n) for f, n in zip(figures, names)]
     figures += split_figures(results, paths)
     figures += completion_figures
+    figures += changes_figures
     write_text(paths.html, render_report("m3tr study: HD map completion", report_meta(results, cfg), tables, figures))
     log.info("wrote %d tables to %s, %d figures, %s", len(tables), paths.tables, len(figures), paths.html)
     return Report(tables, figures, paths.html)

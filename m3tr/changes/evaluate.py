@@ -1,0 +1,81 @@
+"""Evaluation of change detection: average precision of the outdated scores per change type.
+
+Input: one row per prior element of an evaluated sample (:data:`ELEMENT_COLUMNS`), with
+the truth (:func:`m3tr.changes.detect.outdated_elements`) and the prior model's and the
+baseline's scores. Elements beyond the prior model's queries have no prior-model score and
+are left out of both (the comparison is paired).
+
+Per change type ``t`` the positives are the outdated elements explained by a change of
+type ``t``, the negatives every current element; ``all`` takes every outdated element.
+AP is scikit-learn's ``average_precision_score`` (step-wise, no interpolation); precision
+and recall are read at ``changes.threshold``. Intervals: the study's paired bootstrap over
+samples (:func:`m3tr.evaluation.bootstrap.draw`, ``evaluate.bootstrap_*``): every
+resample weights the same samples for both scores, so the difference has its own interval.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import polars as pl
+from sklearn.metrics import average_precision_score
+
+from m3tr.changes.config import CHANGES_IN_PRIOR
+from m3tr.evaluation.bootstrap import BootstrapParams, draw, interval_dict
+
+ELEMENT_COLUMNS = ("log_id", "sample_id", "element", "cls", "outdated", "change_type", "change_id", "distance_m",
+                   "score_model", "score_baseline")
+SCORES = ("score_model", "score_baseline")
+GROUPS = (*CHANGES_IN_PRIOR, "other", "all")
+
+
+def _ap(y: np.ndarray, s: np.ndarray, w: np.ndarray | None = None) -> float:
+    if w is not None:
+        keep = w > 0
+        y, s, w = y[keep], s[keep], w[keep]
+    if not y.any() or y.all():
+        return float("nan")
+    return float(average_precision_score(y, s, sample_weight=w))
+
+
+def _precision_recall(y: np.ndarray, s: np.ndarray, threshold: float, w: np.ndarray | None = None) -> tuple[float, float]:
+    w = np.ones(len(y)) if w is None else w.astype(np.float64)
+    hit = s >= threshold
+    tp = float((w * (hit & y)).sum())
+    flagged, pos = float((w * hit).sum()), float((w * y).sum())
+    return (tp / flagged if flagged else float("nan")), (tp / pos if pos else float("nan"))
+
+
+def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: float) -> dict:
+    """Per group of :data:`GROUPS`: counts, AP of both scores and of their difference with
+    intervals, precision and recall at ``threshold`` (JSON-ready; APs as fractions)."""
+    scored = elements.filter(pl.col("score_model").is_not_nan())
+    samples = sorted(set(scored["sample_id"].to_list()))
+    draws = draw(samples, boot) if boot.samples else None
+    index = {s: i for i, s in enumerate(samples)}
+    row_sample = np.array([index[s] for s in scored["sample_id"].to_list()], dtype=np.int64)
+    outdated = scored["outdated"].to_numpy()
+    kind = np.asarray(scored["change_type"].to_list(), dtype=object)
+    out: dict = {"elements": int(len(elements)), "scored": int(len(scored)), "samples": len(samples),
+                 "threshold": threshold, "bootstrap": None if draws is None else draws.describe(), "groups": {}}
+    for group in GROUPS:
+        rows = ~outdated | (outdated if group == "all" else (kind == group))
+        y = outdated[rows]
+        entry: dict = {"positives": int(y.sum()), "negatives": int((~y).sum())}
+        reps = {}
+        for score in SCORES:
+            s = scored[score].to_numpy()[rows]
+            p, r = _precision_recall(y, s, threshold)
+            entry[score] = {"AP": _ap(y, s), "precision": p, "recall": r}
+            if draws is not None and y.any():
+                weights = draws.weights[:, row_sample[rows]]
+                reps[score] = np.array([_ap(y, s, w) for w in weights])
+                entry[score]["AP_ci"] = interval_dict(reps[score], boot.ci_level)
+                pr = np.array([_precision_recall(y, s, threshold, w) for w in weights])
+                entry[score]["precision_ci"] = interval_dict(pr[:, 0], boot.ci_level)
+                entry[score]["recall_ci"] = interval_dict(pr[:, 1], boot.ci_level)
+        a, b = entry["score_model"]["AP"], entry["score_baseline"]["AP"]
+        entry["AP_difference"] = {"value": a - b if np.isfinite(a) and np.isfinite(b) else float("nan"),
+                                  "ci": interval_dict(reps["score_model"] - reps["score_baseline"], boot.ci_level)
+                                  if len(reps) == 2 else None}
+        out["groups"][group] = entry
+    return out

@@ -1,0 +1,220 @@
+"""The study's change-detection stages: stale priors of a split's logs, then the outdated scores.
+
+``stale@<dataset>`` (:func:`write_stale_priors`, AV2-layout datasets of ``stale.datasets``):
+for every log of ``stale.split`` of the dataset's split table, the stale prior of its map
+(:func:`m3tr.changes.stale.stale_archive`) as an AV2 map JSON of the same name under
+``<out>/<log_id>/``, and every change in ``<out>/changes.parquet`` (table ``map_changes``).
+
+``changes@<model>`` (:func:`run_changes`): every sample of those logs is cut from the stale
+prior and from the true map by the label rules; the prior model runs with the whole stale
+prior as its prior, the baseline (``changes.baseline``, prior-free) on the sensors alone.
+Each prior element gets both outdated scores and its truth (:mod:`m3tr.changes.detect`);
+the rows go to ``<out>/elements.parquet``, the metrics (:func:`m3tr.changes.evaluate.change_metrics`)
+to ``metrics/changes/<model>.json`` with a figure of the log with the most changes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+
+from m3tr.changes.config import CHANGE_TYPES, ChangesConfig, StaleConfig
+from m3tr.changes.detect import baseline_scores, outdated_elements, prior_model_scores
+from m3tr.changes.evaluate import change_metrics
+from m3tr.changes.stale import MapChange, stale_archive
+from m3tr.completion.config import DropSpec
+from m3tr.completion.local import read_log_samples, run_model, sample_priors
+from m3tr.completion.pipeline import load_model, resolve_device
+from m3tr.config import Params
+from m3tr.datasets import av2
+from m3tr.datasets.config import LabelsConfig
+from m3tr.datasets.instances import sample_instances
+from m3tr.errors import ConfigError, InputError, MissingFileError
+from m3tr.evaluation.config import EvaluateConfig
+from m3tr.io import atomic_dir, write_json
+from m3tr.maps.prior import load_prior_map
+from m3tr.schema import read_table, write_table
+
+log = logging.getLogger(__name__)
+
+DATASET = "av2"
+
+
+def _logs(data_root: Path, split: str, dataset: str = DATASET) -> list[tuple[str, str]]:
+    """``(log_id, original split folder)`` of every log of ``split`` in the dataset's split table."""
+    splits = pl.from_arrow(read_table(data_root / "split" / dataset / "sample_splits.parquet", "sample_splits"))
+    samples = pl.from_arrow(read_table(data_root / "labels" / dataset / "samples.parquet", "samples",
+                                       columns=["log_id", "original_split"]))
+    logs = sorted(set(splits.filter(pl.col("split") == split)["log_id"].to_list()))
+    if not logs:
+        raise ConfigError(f"stale.split: split {split!r} of {dataset} has no log")
+    original = dict(samples.unique("log_id").select("log_id", "original_split").iter_rows())
+    return [(lid, original[lid]) for lid in logs]
+
+
+def _dataset_root(params: Params, dataset: str = DATASET) -> Path:
+    spec = (params.get("datasets") or {}).get(dataset) or {}
+    if spec.get("root") is None:
+        raise ConfigError(f"{params.where}:datasets.{dataset}.root: missing (the logs' dataset root)")
+    if spec.get("kind", "av2") != "av2":
+        raise ConfigError(f"{params.where}:stale.datasets: {dataset!r} is a {spec.get('kind')} dataset; stale priors "
+                          "are made from AV2 map JSON (AV2-layout datasets only)")
+    return Path(spec["root"])
+
+
+def changes_table(changes: list[MapChange], log_id: str) -> pa.Table:
+    """The ``map_changes`` rows of one log."""
+    def pts(xy):
+        return [[float(x), float(y), 0.0] for x, y in xy]
+
+    return pa.table({
+        "log_id": [log_id] * len(changes),
+        "change_id": [c.change_id for c in changes],
+        "change_type": [c.change_type for c in changes],
+        "av2_ids": [list(c.av2_ids) for c in changes],
+        "offset_m": [c.offset_m for c in changes],
+        "detail": [c.detail for c in changes],
+        "prior_points": [pts(c.prior_xy) for c in changes],
+        "true_points": [pts(c.true_xy) for c in changes],
+    })
+
+
+def read_changes(path: Path) -> dict[str, list[MapChange]]:
+    """The ``map_changes`` table as ``{log_id: [MapChange]}``."""
+    table = read_table(path, "map_changes").to_pylist()
+    out: dict[str, list[MapChange]] = {}
+    for r in table:
+        xy = lambda p: np.asarray(p, dtype=np.float64).reshape(-1, 3)[:, :2]  # noqa: E731
+        out.setdefault(r["log_id"], []).append(MapChange(r["change_id"], r["change_type"], tuple(r["av2_ids"]),
+                                                         float(r["offset_m"]), r["detail"], xy(r["prior_points"]),
+                                                         xy(r["true_points"])))
+    return out
+
+
+def write_stale_priors(params: Params, dataset: str, data_root: Path, out_root: Path, summary_path: Path) -> dict:
+    """The ``stale@<dataset>`` stage (module docstring); returns the summary written to ``summary_path``."""
+    cfg = params.section(StaleConfig, "stale")
+    if dataset not in cfg.datasets:
+        raise ConfigError(f"{params.where}:stale.datasets: {dataset!r} is not listed there ({list(cfg.datasets)})")
+    root = _dataset_root(params, dataset)
+    tables, counts = [], {t: 0 for t in CHANGE_TYPES}
+    logs = _logs(data_root, cfg.split, dataset)
+    with atomic_dir(out_root) as tmp:
+        for log_id, original in logs:
+            lg = av2.AV2Log(root, original, log_id)
+            map_path = lg.map_path
+            try:
+                archive = json.loads(map_path.read_text())
+            except json.JSONDecodeError as err:
+                raise InputError(f"{map_path}: not valid JSON: {err}") from err
+            _, poses = av2.read_poses(lg.log_dir)
+            stale, changes = stale_archive(archive, log_id, poses[:, :2, 3], cfg)
+            (tmp / log_id).mkdir()
+            (tmp / log_id / map_path.name).write_text(json.dumps(stale))
+            tables.append(changes_table(changes, log_id))
+            for c in changes:
+                counts[c.change_type] += 1
+        write_table(pa.concat_tables(tables) if tables else pa.table({}), tmp / "changes.parquet", "map_changes")
+    summary = {"dataset": dataset, "split": cfg.split, "logs": len(logs), "changes": sum(counts.values()), "by_type": counts}
+    write_json(summary_path, summary)
+    log.info("stale priors of %d %s logs: %s", len(logs), cfg.split, counts)
+    return summary
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float as ``None`` (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def run_changes(model: str, params: Params, data_root: Path, models_root: Path, stale_root: Path, out_root: Path,
+                metrics_path: Path, progress: bool = True) -> dict:
+    """The ``changes@<model>`` stage (module docstring); returns the metrics written.
+
+    Raises:
+        ConfigError: ``model`` or the baseline is not a model of the study, or the baseline has prior queries.
+        MissingFileError: a stale prior or a checkpoint is missing.
+    """
+    cfg = params.section(ChangesConfig, "changes")
+    stale_cfg = params.section(StaleConfig, "stale")
+    models = params.get("models") or {}
+    for name, what in ((model, "changes.models"), (cfg.baseline, "changes.baseline")):
+        if name not in models:
+            raise ConfigError(f"{params.where}:{what}: {name!r} is not a key of models:")
+    labels = params.section(LabelsConfig, "labels")
+    boot = params.section(EvaluateConfig, "evaluate").bootstrap()
+    dev = resolve_device(cfg.device)
+    prior_model = load_model(models_root / model, dev)
+    baseline = load_model(models_root / cfg.baseline, dev)
+    if not prior_model.cfg.use_prior:
+        raise ConfigError(f"{params.where}:changes.models: {model!r} has no prior queries: it cannot score a prior")
+    if baseline.cfg.use_prior:
+        raise ConfigError(f"{params.where}:changes.baseline: {cfg.baseline!r} has prior queries; the baseline is prior-free")
+    from m3tr.training.pipeline import dataset_kwargs
+
+    all_changes = read_changes(stale_root / "changes.parquet")
+    root = _dataset_root(params)
+    rows: list[dict] = []
+    figure_inputs = None
+    for log_id, original in _logs(data_root, stale_cfg.split):
+        lg = av2.AV2Log(root, original, log_id)
+        stale_path = stale_root / log_id / lg.map_path.name
+        if not stale_path.is_file():
+            raise MissingFileError(f"stale prior not found: {stale_path} (run the stale@{DATASET} stage)")
+        samples = read_log_samples(lg.log_dir, labels)
+        stale = load_prior_map(stale_path, None, labels)
+        true_map = load_prior_map(lg.map_path, None, labels)
+        priors = sample_priors(stale, samples, labels, DropSpec())
+        truths = [sample_instances(true_map.elements, pose, labels, sid).instances
+                  for sid, pose in zip(samples.sample_ids, samples.city_from_ego)]
+        pm = run_model(prior_model, samples, priors, dataset_kwargs(prior_model.cfg), dev, progress)
+        bl = run_model(baseline, samples, priors, dataset_kwargs(baseline.cfg), dev, progress)
+        changes = all_changes.get(log_id, [])
+        log_rows = []
+        for s, sid in enumerate(samples.sample_ids):
+            prior = priors[s].kept
+            truth = outdated_elements(prior, truths[s], samples.city_from_ego[s], changes, cfg)
+            m = prior_model_scores(prior, pm[s], prior_model.cfg.num_points, prior_model.cfg.point_dims,
+                                   cfg.displacement_scale_m)
+            b = baseline_scores(prior, bl[s], baseline.cfg.num_points, baseline.cfg.point_dims, cfg.displacement_scale_m)
+            for j, inst in enumerate(prior):
+                log_rows.append({"log_id": log_id, "sample_id": sid, "element": j, "cls": inst.cls,
+                                 "outdated": bool(truth.outdated[j]), "change_type": truth.change_type[j],
+                                 "change_id": truth.change_id[j], "distance_m": float(min(truth.distance_m[j], 1e6)),
+                                 "score_model": float(m[j]), "score_baseline": float(b[j])})
+        rows += log_rows
+        if figure_inputs is None or len(changes) > len(figure_inputs[3]):
+            figure_inputs = (log_id, samples, priors, changes, log_rows, true_map)
+    elements = pl.DataFrame(rows, schema={"log_id": pl.String, "sample_id": pl.String, "element": pl.Int32,
+                                          "cls": pl.String, "outdated": pl.Boolean, "change_type": pl.String,
+                                          "change_id": pl.String, "distance_m": pl.Float64, "score_model": pl.Float64,
+                                          "score_baseline": pl.Float64})
+    metrics = change_metrics(elements, boot, cfg.threshold)
+    metrics = {"model": model, "baseline": cfg.baseline, "split": stale_cfg.split,
+               "changes": {t: sum(c.change_type == t for cs in all_changes.values() for c in cs) for t in CHANGE_TYPES},
+               **metrics}
+    with atomic_dir(out_root) as tmp:
+        write_table(elements.to_arrow(), tmp / "elements.parquet", "change_elements")
+        if figure_inputs is not None:
+            from m3tr.changes.figure import change_figure
+
+            change_figure(*figure_inputs, threshold=cfg.threshold, path=tmp / "changes.png", model=model,
+                          baseline=cfg.baseline)
+            metrics["figure"] = str(out_root / "changes.png")
+            metrics["figure_log"] = figure_inputs[0]
+    write_json(metrics_path, _finite(metrics))
+    g = metrics["groups"]["all"]
+    log.info("changes@%s: %d outdated of %d scored prior elements; AP %s vs baseline %s", model, g["positives"],
+             metrics["scored"], g["score_model"]["AP"], g["score_baseline"]["AP"])
+    return metrics
