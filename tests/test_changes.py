@@ -209,3 +209,22 @@ def test_the_report_section_has_a_row_per_change_type_with_intervals_and_the_fig
     assert all_row[2] == "80" and all_row[3] == "160" and "[" in all_row[4] and "model better" in all_row[6]
     assert "crossing_removed" in md and len(figures) == 1
     assert changes_section(tmp_path / "nothing") == (None, [])
+
+
+def test_a_change_type_is_ranked_against_current_elements_of_its_own_classes():
+    rows = _elements().to_dicts()
+    # current crossings with high outdated scores: they would bury the boundary positives if pooled
+    rows += [{**rows[2], "sample_id": f"s{k:03d}", "element": 50, "cls": "ped_crossing", "score_model": 0.99}
+             for k in range(40)]
+    m = change_metrics(pl.DataFrame(rows), BootstrapParams(samples=0), threshold=0.5)
+    assert m["groups"]["divider_shifted"]["negatives"] == 160 and m["groups"]["divider_shifted"]["classes"] == ["boundary"]
+    assert m["groups"]["divider_shifted"]["score_model"]["AP"] > 0.9
+    assert m["groups"]["all"]["negatives"] == 200 and m["groups"]["all"]["score_model"]["AP"] < 0.9
+
+
+def test_a_log_without_changes_writes_an_empty_change_table(tmp_path):
+    from m3tr.changes.stage import changes_table, read_changes
+    from m3tr.schema import write_table
+
+    write_table(changes_table([], "log"), tmp_path / "changes.parquet", "map_changes")
+    assert read_changes(tmp_path / "changes.parquet") == {}

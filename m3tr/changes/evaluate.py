@@ -6,7 +6,10 @@ baseline's scores. Elements beyond the prior model's queries have no prior-model
 are left out of both (the comparison is paired).
 
 Per change type ``t`` the positives are the outdated elements explained by a change of
-type ``t``, the negatives every current element; ``all`` takes every outdated element.
+type ``t``, the negatives the current elements of the classes those positives have (a
+shifted divider is ranked against current dividers and centerlines, not against crossings:
+the scores' levels differ by class); ``all`` takes every outdated element against every
+current one.
 AP is scikit-learn's ``average_precision_score`` (step-wise, no interpolation); precision
 and recall are read at ``changes.threshold``. Intervals: the study's paired bootstrap over
 samples (:func:`m3tr.evaluation.bootstrap.draw`, ``evaluate.bootstrap_*``): every
@@ -55,12 +58,18 @@ def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: flo
     row_sample = np.array([index[s] for s in scored["sample_id"].to_list()], dtype=np.int64)
     outdated = scored["outdated"].to_numpy()
     kind = np.asarray(scored["change_type"].to_list(), dtype=object)
+    cls = np.asarray(scored["cls"].to_list(), dtype=object)
     out: dict = {"elements": int(len(elements)), "scored": int(len(scored)), "samples": len(samples),
                  "threshold": threshold, "bootstrap": None if draws is None else draws.describe(), "groups": {}}
     for group in GROUPS:
-        rows = ~outdated | (outdated if group == "all" else (kind == group))
+        if group == "all":
+            rows = np.ones(len(outdated), dtype=bool)
+        else:
+            positive = outdated & (kind == group)
+            rows = positive | (~outdated & np.isin(cls, np.unique(cls[positive])))
         y = outdated[rows]
-        entry: dict = {"positives": int(y.sum()), "negatives": int((~y).sum())}
+        entry: dict = {"positives": int(y.sum()), "negatives": int((~y).sum()),
+                       "classes": sorted(set(cls[rows & outdated].tolist()))}
         reps = {}
         for score in SCORES:
             s = scored[score].to_numpy()[rows]

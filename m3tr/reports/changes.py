@@ -64,8 +64,9 @@ def changes_section(metrics_dir: Path) -> tuple[Table | None, list[Figure]]:
     notes += [
         "A prior element is outdated when one of its points lies farther than changes.outdated_m from every true element "
         "of its class in the sample; its change is the nearest change of the log (other: none within changes.attribution_m). "
-        "Positives of a row: the outdated elements of that change; negatives: every current element. crossing_added has no "
-        "outdated element in the prior (the prior lacks it) and no row.",
+        "Positives of a row: the outdated elements of that change; negatives: the current elements of the classes those "
+        "positives have (all: every current element). crossing_added has no outdated element in the prior (the prior "
+        "lacks it) and no row.",
         "AP: average precision of the outdated scores, percent, with the paired bootstrap interval over samples; "
         "P / R: precision and recall at changes.threshold.",
     ]
