@@ -12,7 +12,8 @@ import pytest
 
 from m3tr.changes.config import CHANGE_TYPES, ChangesConfig, StaleConfig
 from m3tr.changes.detect import baseline_scores, outdated_elements, prior_model_scores
-from m3tr.changes.evaluate import GROUPS, change_metrics
+from m3tr.changes.evaluate import GROUPS, change_metrics, changed_area_metrics
+from m3tr.changes.stage import _finite
 from m3tr.changes.stale import MapChange, stale_archive
 from m3tr.completion.local import SamplePrediction
 from m3tr.config import from_dict
@@ -20,6 +21,7 @@ from m3tr.constants import CLASS_INDEX
 from m3tr.datasets.instances import Instance
 from m3tr.errors import ConfigError
 from m3tr.evaluation.bootstrap import BootstrapParams
+from m3tr.evaluation.evaluate import EvalParams
 from m3tr.geometry import element_points
 from tests.synthetic_av2_map import CROSSING_ID, IDS, road_map
 
@@ -193,11 +195,12 @@ def test_change_metrics_separate_an_informative_score_from_a_random_one_with_pai
 def test_the_report_section_has_a_row_per_change_type_with_intervals_and_the_figure(tmp_path):
     import json
 
-    from m3tr.changes.stage import _finite
     from m3tr.reports.changes import changes_section
     from m3tr.reports.render import to_markdown
 
     m = change_metrics(_elements(), BootstrapParams(samples=50, seed=0), threshold=0.5)
+    gt, preds, samples = _area_tables()
+    m["changed_areas"] = _finite(changed_area_metrics(gt, preds, samples, EvalParams(), BootstrapParams(samples=50)))
     metrics = {"model": "m3tr_generalist", "baseline": "maptrv2", "split": "val",
                "changes": {t: 1 for t in CHANGE_TYPES}, **m, "figure": str(tmp_path / "changes.png"), "figure_log": "l"}
     (tmp_path / "metrics").mkdir()
@@ -208,6 +211,8 @@ def test_the_report_section_has_a_row_per_change_type_with_intervals_and_the_fig
     all_row = next(r for r in table.blocks[0].rows if r[1] == "all")
     assert all_row[2] == "80" and all_row[3] == "160" and "[" in all_row[4] and "model better" in all_row[6]
     assert "crossing_removed" in md and len(figures) == 1
+    area = table.blocks[1]
+    assert [r[1] for r in area.rows] == ["none", "detected", "given"] and "the changed areas" in area.title
     assert changes_section(tmp_path / "nothing") == (None, [])
 
 
@@ -228,3 +233,32 @@ def test_a_log_without_changes_writes_an_empty_change_table(tmp_path):
 
     write_table(changes_table([], "log"), tmp_path / "changes.parquet", "map_changes")
     assert read_changes(tmp_path / "changes.parquet") == {}
+
+
+def _area_tables():
+    """Per sample a true divider at y = 0; the stale prior had it at y = 2: kept as it is (none),
+    it is a false positive and the truth is missed; dropped (detected in half the samples,
+    given in all), the model's new element at y = 0 finds it."""
+    import pyarrow as pa
+
+    line = lambda y: [[float(x), y, 0.0] for x in range(0, 21, 2)]  # noqa: E731
+    samples = [f"s{k:02d}" for k in range(20)]
+    gt = pa.table({"sample_id": samples, "cls": ["divider_dashed"] * 20, "points": [line(0.0)] * 20, "closed": [False] * 20})
+
+    def preds(found):
+        rows = [(s, 1.0, line(2.0)) if not f else (s, 0.9, line(0.0)) for s, f in zip(samples, found)]
+        return pa.table({"sample_id": [r[0] for r in rows], "cls": ["divider_dashed"] * len(rows),
+                         "score": pa.array([r[1] for r in rows], pa.float32()), "points": [r[2] for r in rows],
+                         "from_prior_query": [False] * len(rows)})
+
+    return gt, {"none": preds([False] * 20), "detected": preds([k % 2 == 0 for k in range(20)]),
+                "given": preds([True] * 20)}, samples
+
+
+def test_the_completed_map_on_the_changed_areas_is_better_with_the_outdated_elements_dropped():
+    gt, preds, samples = _area_tables()
+    m = changed_area_metrics(gt, preds, samples, EvalParams(), BootstrapParams(samples=100, seed=0))
+    assert m["masks"]["none"]["mAP"] == 0.0 and m["masks"]["given"]["mAP"] == 1.0
+    assert 0.0 < m["masks"]["detected"]["mAP"] < 1.0
+    assert m["differences"]["given - none"]["ci"]["lo"] > 0.9
+    assert m["differences"]["detected - given"]["ci"]["hi"] < 0.0

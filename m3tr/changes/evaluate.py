@@ -14,16 +14,25 @@ AP is scikit-learn's ``average_precision_score`` (step-wise, no interpolation); 
 and recall are read at ``changes.threshold``. Intervals: the study's paired bootstrap over
 samples (:func:`m3tr.evaluation.bootstrap.draw`, ``evaluate.bootstrap_*``): every
 resample weights the same samples for both scores, so the difference has its own interval.
+
+The completed map on the changed areas (:func:`changed_area_metrics`): per sample, the
+true elements near a change (``changes.attribution_m`` of its geometry, either side) are
+the ground truth; the completed local map's elements near one are the predictions (kept
+prior elements with score 1, the model's new elements with theirs), for three masks
+(:data:`MASKS`); the project's Chamfer AP over all elements (``evaluate:``), paired
+bootstrap intervals of the differences.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 from sklearn.metrics import average_precision_score
 
 from m3tr.changes.config import CHANGES_IN_PRIOR
 from m3tr.evaluation.bootstrap import BootstrapParams, draw, interval_dict
+from m3tr.evaluation.evaluate import EvalParams, evaluate_predictions
 
 ELEMENT_COLUMNS = ("log_id", "sample_id", "element", "cls", "outdated", "change_type", "change_id", "distance_m",
                    "score_model", "score_baseline")
@@ -87,4 +96,43 @@ def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: flo
                                   "ci": interval_dict(reps["score_model"] - reps["score_baseline"], boot.ci_level)
                                   if len(reps) == 2 else None}
         out["groups"][group] = entry
+    return out
+
+
+#: The masks a completion on the changed areas is compared with: the stale prior kept as it
+#: is, the elements the prior model judged outdated dropped, the truly outdated ones dropped.
+MASKS = ("none", "detected", "given")
+
+
+def changed_area_metrics(gt: pa.Table, predictions: dict[str, pa.Table], samples: list[str], params: EvalParams,
+                         boot: BootstrapParams) -> dict:
+    """AP of the completed local maps on the changed areas, per mask of :data:`MASKS`.
+
+    Args:
+        gt: the true elements in the changed areas (``instances`` columns), every sample.
+        predictions: per mask, the completed local maps' elements in the changed areas: the
+            kept prior elements (score 1) and the model's new elements (``predictions`` columns).
+        samples: every evaluated sample (a sample without a changed area counts for the
+            false positives of its predictions only).
+
+    Returns:
+        Per mask ``{"mAP", "AP", "mAP_ci", "counts"}`` and the paired differences
+        ``detected - none``, ``given - none``, ``detected - given`` with intervals (fractions).
+    """
+    draws = draw(samples, boot) if boot.samples else None
+    out: dict = {"masks": {}, "differences": {}, "samples": len(samples),
+                 "bootstrap": None if draws is None else draws.describe()}
+    reps = {}
+    for mask in MASKS:
+        res = evaluate_predictions(gt, predictions[mask], params, samples=samples, bootstrap=draws)["all"]
+        entry = {"mAP": res["mAP"], "AP": res["AP"], "counts": res["counts"]}
+        if "replicates" in res:
+            reps[mask] = res["replicates"]["mAP"]
+            entry["mAP_ci"] = interval_dict(reps[mask], boot.ci_level)
+        out["masks"][mask] = entry
+    for a, b in (("detected", "none"), ("given", "none"), ("detected", "given")):
+        va, vb = out["masks"][a]["mAP"], out["masks"][b]["mAP"]
+        value = None if va is None or vb is None else va - vb
+        ci = interval_dict(reps[a] - reps[b], boot.ci_level) if a in reps and b in reps else None
+        out["differences"][f"{a} - {b}"] = {"value": value, "ci": ci}
     return out

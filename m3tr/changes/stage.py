@@ -10,7 +10,10 @@ prior and from the true map by the label rules; the prior model runs with the wh
 prior as its prior, the baseline (``changes.baseline``, prior-free) on the sensors alone.
 Each prior element gets both outdated scores and its truth (:mod:`m3tr.changes.detect`);
 the rows go to ``<out>/elements.parquet``, the metrics (:func:`m3tr.changes.evaluate.change_metrics`)
-to ``metrics/changes/<model>.json`` with a figure of the log with the most changes.
+to ``metrics/changes/<model>.json`` with a figure of the log with the most changes. The model
+then completes every sample twice more, with the elements it judged outdated dropped and
+with the truly outdated ones dropped, and the completed local maps are scored on the changed
+areas against the stale prior kept as it is (:func:`m3tr.changes.evaluate.changed_area_metrics`).
 """
 
 from __future__ import annotations
@@ -26,20 +29,22 @@ import pyarrow as pa
 
 from m3tr.changes.config import CHANGE_TYPES, ChangesConfig, StaleConfig
 from m3tr.changes.detect import baseline_scores, outdated_elements, prior_model_scores
-from m3tr.changes.evaluate import change_metrics
+from m3tr.changes.evaluate import MASKS, change_metrics, changed_area_metrics
 from m3tr.changes.stale import MapChange, stale_archive
 from m3tr.completion.config import DropSpec
-from m3tr.completion.local import read_log_samples, run_model, sample_priors
+from m3tr.completion.local import SamplePrior, read_log_samples, run_model, sample_priors
 from m3tr.completion.pipeline import load_model, resolve_device
 from m3tr.config import Params
+from m3tr.constants import CLASSES
 from m3tr.datasets import av2
 from m3tr.datasets.config import LabelsConfig
 from m3tr.datasets.instances import sample_instances
 from m3tr.errors import ConfigError, InputError, MissingFileError
 from m3tr.evaluation.config import EvaluateConfig
+from m3tr.geometry import transform_points
 from m3tr.io import atomic_dir, write_json
 from m3tr.maps.prior import load_prior_map
-from m3tr.schema import read_table, write_table
+from m3tr.schema import POINTS_TYPE, read_table, write_table
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +143,76 @@ def _finite(obj):
     return obj
 
 
+def _near(pts_city: np.ndarray, zone) -> bool:
+    """Whether an element (city frame) reaches into the changed areas ``zone`` (``None``: none)."""
+    import shapely
+
+    if zone is None:
+        return False
+    geom = shapely.LineString(pts_city[:, :2]) if len(pts_city) > 1 else shapely.Point(pts_city[0, :2])
+    return bool(geom.intersects(zone))
+
+
+def _changed_area_rows(area: dict, model, samples, priors, truths, full_prior_preds, log_rows: list[dict],
+                       changes: list[MapChange], cfg: ChangesConfig, dev, progress: bool, kwargs: dict) -> None:
+    """Complete a log's samples with each mask of :data:`MASKS` and keep, per sample, the true
+    elements and the completed local map's elements near a change (``area`` collects them)."""
+    import shapely
+
+    zone = None
+    if changes:
+        zone = shapely.union_all([(shapely.LineString(c.where_xy) if len(c.where_xy) > 1 else shapely.Point(c.where_xy[0]))
+                                  .buffer(cfg.attribution_m) for c in changes if len(c.where_xy)])
+    by_sample: dict[str, dict[int, dict]] = {}
+    for r in log_rows:
+        by_sample.setdefault(r["sample_id"], {})[r["element"]] = r
+    masks = {"none": [np.zeros(len(p.labels.instances), dtype=bool) for p in priors]}
+    for name, key in (("given", "outdated"), ("detected", None)):
+        masks[name] = []
+        for sid, p in zip(samples.sample_ids, priors):
+            rows = by_sample.get(sid, {})
+            if key:
+                m = [bool(rows[j]["outdated"]) if j in rows else False for j in range(len(p.labels.instances))]
+            else:
+                m = [bool(j in rows and np.isfinite(rows[j]["score_model"]) and rows[j]["score_model"] >= cfg.threshold)
+                     for j in range(len(p.labels.instances))]
+            masks[name].append(np.asarray(m, dtype=bool))
+    preds = {"none": full_prior_preds}
+    for name in ("given", "detected"):
+        masked = [SamplePrior(p.labels, m, p.defined) for p, m in zip(priors, masks[name])]
+        preds[name] = run_model(model, samples, masked, kwargs, dev, progress)
+    for s, (sid, pose) in enumerate(zip(samples.sample_ids, samples.city_from_ego)):
+        if full_prior_preds[s] is None:
+            continue
+        area["samples"].append(sid)
+        for inst in truths[s]:
+            if _near(transform_points(pose, inst.points), zone):
+                area["gt"].append((sid, inst.cls, inst.points, inst.closed))
+        for name in MASKS:
+            pd = preds[name][s]
+            for inst, dropped in zip(priors[s].labels.instances, masks[name][s]):
+                if not dropped and _near(transform_points(pose, inst.points), zone):
+                    area["pred"][name].append((sid, inst.cls, 1.0, inst.points))
+            for label, score, pts in zip(pd.labels.tolist(), pd.scores.tolist(), pd.points):
+                if _near(transform_points(pose, pts.astype(np.float64)), zone):
+                    area["pred"][name].append((sid, CLASSES[label], float(score), pts))
+
+
+def _points(rows) -> pa.Array:
+    return pa.array([np.asarray(p, dtype=np.float32).reshape(-1, 3).tolist() for p in rows], type=POINTS_TYPE)
+
+
+def _instances_table(rows: list[tuple]) -> pa.Table:
+    return pa.table({"sample_id": pa.array([r[0] for r in rows], pa.string()), "cls": pa.array([r[1] for r in rows], pa.string()),
+                     "points": _points([r[2] for r in rows]), "closed": pa.array([r[3] for r in rows], pa.bool_())})
+
+
+def _predictions_table(rows: list[tuple]) -> pa.Table:
+    return pa.table({"sample_id": pa.array([r[0] for r in rows], pa.string()), "cls": pa.array([r[1] for r in rows], pa.string()),
+                     "score": pa.array([r[2] for r in rows], pa.float32()), "points": _points([r[3] for r in rows]),
+                     "from_prior_query": pa.array([False] * len(rows), pa.bool_())})
+
+
 def run_changes(model: str, params: Params, data_root: Path, models_root: Path, stale_root: Path, out_root: Path,
                 metrics_path: Path, progress: bool = True) -> dict:
     """The ``changes@<model>`` stage (module docstring); returns the metrics written.
@@ -166,6 +241,7 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
     all_changes = read_changes(stale_root / "changes.parquet")
     root = _dataset_root(params)
     rows: list[dict] = []
+    area = {"gt": [], "pred": {m: [] for m in MASKS}, "samples": []}
     figure_inputs = None
     for log_id, original in _logs(data_root, stale_cfg.split):
         lg = av2.AV2Log(root, original, log_id)
@@ -194,6 +270,8 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
                                  "change_id": truth.change_id[j], "distance_m": float(min(truth.distance_m[j], 1e6)),
                                  "score_model": float(m[j]), "score_baseline": float(b[j])})
         rows += log_rows
+        _changed_area_rows(area, prior_model, samples, priors, truths, pm, log_rows, changes, cfg, dev, progress,
+                           dataset_kwargs(prior_model.cfg))
         if figure_inputs is None or len(changes) > len(figure_inputs[3]):
             figure_inputs = (log_id, samples, priors, changes, log_rows, true_map)
     elements = pl.DataFrame(rows, schema={"log_id": pl.String, "sample_id": pl.String, "element": pl.Int32,
@@ -201,6 +279,9 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
                                           "change_id": pl.String, "distance_m": pl.Float64, "score_model": pl.Float64,
                                           "score_baseline": pl.Float64})
     metrics = change_metrics(elements, boot, cfg.threshold)
+    metrics["changed_areas"] = changed_area_metrics(
+        _instances_table(area["gt"]), {m: _predictions_table(area["pred"][m]) for m in MASKS}, area["samples"],
+        params.section(EvaluateConfig, "evaluate").params_for(DATASET), boot)
     metrics = {"model": model, "baseline": cfg.baseline, "split": stale_cfg.split,
                "changes": {t: sum(c.change_type == t for cs in all_changes.values() for c in cs) for t in CHANGE_TYPES},
                **metrics}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from m3tr.constants import CLASSES
 from m3tr.errors import InputError
 from m3tr.formatting import percent, percent_interval
 from m3tr.reports.html import Figure
@@ -44,7 +45,8 @@ def changes_section(metrics_dir: Path) -> tuple[Table | None, list[Figure]]:
         return None, []
     columns = ["model", "change", "outdated", "current", "AP model", "AP baseline", "Δ AP (model − baseline)",
                "P / R model", "P / R baseline"]
-    rows, figures, notes = [], [], []
+    rows, figures, notes, area_rows = [], [], [], []
+    area_columns = ["model", "mask", *CLASSES, "mAP", "Δ mAP vs none", "GT", "pred"]
     for path in files:
         try:
             m = json.loads(path.read_text())
@@ -54,6 +56,17 @@ def changes_section(metrics_dir: Path) -> tuple[Table | None, list[Figure]]:
             pr = [f"{percent(e[s]['precision'])} / {percent(e[s]['recall'])}" for s in ("score_model", "score_baseline")]
             rows.append([m["model"], group, str(e["positives"]), str(e["negatives"]), _ci(e["score_model"], "AP"),
                          _ci(e["score_baseline"], "AP"), _difference(e), *pr])
+        area = m.get("changed_areas")
+        if area:
+            diffs = {"detected": area["differences"].get("detected - none"), "given": area["differences"].get("given - none")}
+            for mask, e in area["masks"].items():
+                ci = e.get("mAP_ci")
+                d = diffs.get(mask)
+                area_rows.append([m["model"], mask, *[percent(e["AP"].get(c)) for c in CLASSES],
+                                  percent_interval(e["mAP"], None if not ci else (ci["lo"], ci["hi"])),
+                                  "–" if not d else percent_interval(d["value"], None if not d["ci"] else
+                                                                     (d["ci"]["lo"], d["ci"]["hi"]), signed=True),
+                                  str(sum(e["counts"]["gt"].values())), str(sum(e["counts"]["pred"].values()))])
         counts = ", ".join(f"{k} {v}" for k, v in m["changes"].items())
         notes.append(f"{m['model']} against the baseline {m['baseline']}: {m['samples']} samples of the {m['split']} "
                      f"logs, {m['scored']} of {m['elements']} prior elements scored (the rest are beyond the model's "
@@ -70,4 +83,12 @@ def changes_section(metrics_dir: Path) -> tuple[Table | None, list[Figure]]:
         "AP: average precision of the outdated scores, percent, with the paired bootstrap interval over samples; "
         "P / R: precision and recall at changes.threshold.",
     ]
-    return Table(TABLE_KEY, 8, SECTION, [Block("Ours", columns, rows)], notes), figures
+    blocks = [Block("Ours: outdated prior elements", columns, rows)]
+    if area_rows:
+        blocks.append(Block("Ours: the completed map on the changed areas", area_columns, area_rows))
+        notes.append("Changed areas: per sample, the true elements within changes.attribution_m of a change are the ground "
+                     "truth; the completed local map's elements there (kept prior elements with score 1, the model's new "
+                     "elements) the predictions. Masks: none (the stale prior as it is), detected (the elements judged "
+                     "outdated dropped, the model run again), given (the truly outdated ones dropped). AP over all "
+                     "elements, percent; Δ with the paired bootstrap interval.")
+    return Table(TABLE_KEY, 8, SECTION, blocks, notes), figures
