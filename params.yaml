@@ -440,5 +440,8 @@ complete:
     step_m: 1.0                # point spacing of the test, bin width of the fused polylines
     score_threshold: 0.1       # predicted per-sample elements below this are not merged
     min_seen_m: 5.0            # a sample saw an element when its patch holds this much of it
+    chain_chamfer_m: 1.5       # elements that follow each other chain where they run side by side this close (half a lane)
+    chain_angle_deg: 30.0      # ... and their directions there differ by at most this
+    chain_max_paths: 64        # cap on the chained centerline paths per class and source (reported)
   drivable_outline: auto       # Lanelet2 priors: drivable-area outline as boundary (auto: maps without road_border)
   device: auto
