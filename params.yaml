@@ -443,5 +443,6 @@ complete:
     chain_chamfer_m: 1.5       # elements that follow each other chain where they run side by side this close (half a lane)
     chain_angle_deg: 30.0      # ... and their directions there differ by at most this
     chain_max_paths: 64        # cap on the chained centerline paths per class and source (reported)
+    score_samples: 2.0         # added to the samples that saw an element in its score: more samples, more confidence
   drivable_outline: auto       # Lanelet2 priors: drivable-area outline as boundary (auto: maps without road_border)
   device: auto

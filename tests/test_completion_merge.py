@@ -47,7 +47,7 @@ def test_pieces_of_one_long_line_merge_into_its_seen_extent():
     assert m.points[:, 0].min() == pytest.approx(20.0, abs=1.0) and m.points[:, 0].max() == pytest.approx(140.0, abs=1.0)
     np.testing.assert_allclose(m.points[:, 1], 5.0, atol=1e-9)
     assert (np.diff(m.points[:, 0]) > 0).all()  # in order along the anchor
-    assert m.score == pytest.approx(0.8)  # every sample saw it and predicted it
+    assert m.score == pytest.approx(0.8 * 3 / (3 + MergeConfig().score_samples))  # every sample saw it and predicted it
 
 
 def test_reversed_and_parallel_pieces():
@@ -115,14 +115,15 @@ def test_sources_are_merged_apart_and_prior_scores_one():
     line = _line(-20.0, 20.0, 2.0)
     merged = merge_pieces([Piece("divider_dashed", "prior", 1.0, line, False, 0, (7,)),
                            Piece("divider_dashed", "predicted", 0.5, line + [0, 0.1, 0], False, 0)], patches)
-    assert [(m.source, m.score, m.lanelet_ids) for m in merged] == [("prior", 1.0, (7,)), ("predicted", 0.5, ())]
+    one = 0.5 / (1 + MergeConfig().score_samples)  # one sample saw it
+    assert [(m.source, m.score, m.lanelet_ids) for m in merged] == [("prior", 1.0, (7,)), ("predicted", one, ())]
 
 
 def test_score_counts_samples_that_saw_it_without_predicting_it():
     truth = _line(-20.0, 20.0, 0.0)
     poses = [_pose(0.0), _pose(2.0), _pose(4.0), _pose(300.0)]  # the last patch is far away
     patches = [patch_polygon(p, X_RANGE, Y_RANGE) for p in poses]
-    (m,) = merge_pieces([Piece("boundary", "predicted", 0.6, truth, False, 0)], patches)
+    (m,) = merge_pieces([Piece("boundary", "predicted", 0.6, truth, False, 0)], patches, MergeConfig(score_samples=0.0))
     assert m.score == pytest.approx(0.6 / 3)
     assert merge_pieces([Piece("boundary", "predicted", 0.05, truth, False, 0)], patches) == []  # below threshold
 
@@ -219,6 +220,19 @@ def test_exact_pieces_chain_into_the_root_to_leaf_paths_of_the_seen_lane_graph()
 
     for t in truth:
         assert not np.isnan(t).any() and min(apart(t, m.points) for m in merged) < 0.1
+
+
+def test_confidence_grows_with_the_samples_that_saw_it():
+    """The same per-sample score from more samples (each of which saw the element) scores higher."""
+    truth = _line(-20.0, 20.0, 0.0)
+    scores = []
+    for n in (1, 2, 4, 8):
+        poses = [_pose(0.5 * k) for k in range(n)]
+        pieces = [Piece("divider_dashed", "predicted", 0.5, truth, False, k) for k in range(n)]
+        (m,) = merge_pieces(pieces, [patch_polygon(p, X_RANGE, Y_RANGE) for p in poses])
+        scores.append(m.score)
+    assert scores == sorted(scores) and len(set(scores)) == 4
+    assert scores[-1] == pytest.approx(0.5 * 8 / (8 + MergeConfig().score_samples))
 
 
 def test_merge_config_checks_values():

@@ -73,8 +73,10 @@ source, ``prior`` and ``predicted`` never merged with each other):
    1 for prior elements; for predicted ones the sum, over the samples that saw the
    element (a member, or a patch holding at least ``min(min_seen_m, half its length)`` of
    it), of the best member score in that sample (0 where a sample saw it and predicted
-   nothing), divided by the number of those samples: the mean, so an element predicted
-   once among ten samples that saw it scores low.
+   nothing), divided by the number of those samples plus ``score_samples``. So an element
+   predicted once among ten samples that saw it scores low, and one predicted with score
+   s by each of the n samples that saw it scores s n / (n + ``score_samples``): an element
+   seen by many samples gains confidence over one seen by few.
 """
 
 from __future__ import annotations
@@ -125,6 +127,8 @@ class MergeConfig(Checked):
             a stretch is nearer its own lane than the next one.
         chain_angle_deg: ... and their directions there differ by at most this.
         chain_max_paths: at most this many chained centerline paths per class and source.
+        score_samples: the score's count of samples that saw an element is increased by
+            this (rule 5): confidence grows with the number of samples that saw it.
     """
 
     chamfer_m: Annotated[float, Range(gt=0.0)] = 1.0
@@ -136,6 +140,7 @@ class MergeConfig(Checked):
     chain_chamfer_m: Annotated[float, Range(gt=0.0)] = 1.5
     chain_angle_deg: Annotated[float, Range(ge=0.0, le=90.0)] = 30.0
     chain_max_paths: Annotated[int, Range(ge=1)] = 64
+    score_samples: Annotated[float, Range(ge=0.0)] = 2.0
 
 
 @dataclass
@@ -358,7 +363,7 @@ def _score(members: list[Piece], geometry: NDArrayFloat, closed: bool, patches: 
         if shapely.intersection(line, patches[k]).length >= need:
             seen.add(k)
     best = {s: max(m.score for m in members if m.sample == s) for s in samples}
-    return float(sum(best.values()) / len(seen))
+    return float(sum(best.values()) / (len(seen) + cfg.score_samples))
 
 
 def _merged(cls: str, source: str, members: list[Piece], geometry: NDArrayFloat, closed: bool, score: float) -> MergedElement:
