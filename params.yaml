@@ -440,6 +440,10 @@ complete:
     step_m: 1.0                # point spacing of the test, bin width of the fused polylines
     score_threshold: 0.1       # predicted per-sample elements below this are not merged
     min_seen_m: 5.0            # a sample saw an element when its patch holds this much of it
+    chain_chamfer_m: 1.5       # elements that follow each other chain where they run side by side this close (half a lane)
+    chain_angle_deg: 30.0      # ... and their directions there differ by at most this
+    chain_max_paths: 64        # cap on the chained centerline paths per class and source (reported)
+    score_samples: 2.0         # added to the samples that saw an element in its score: more samples, more confidence
   drivable_outline: auto       # Lanelet2 priors: drivable-area outline as boundary (auto: maps without road_border)
   device: auto
 
