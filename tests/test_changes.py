@@ -140,6 +140,12 @@ def test_an_element_is_outdated_where_the_true_map_has_nothing_of_its_class_near
     assert t.change_type == ["none", "divider_shifted", "divider_shifted", "none"]
     far = outdated_elements(prior, truth, np.eye(4), [], ChangesConfig())
     assert far.change_type[1] == "other"
+    # a crossing that ends on the moved road edge is nearer, but a boundary is explained by the edge's move
+    moved = _inst("boundary", [[0, -6], [20, -6]])
+    edge = MapChange("log:1", "boundary_moved", (9,), 1.0, "", np.array([[0, -6.5], [20, -6.5]]), np.array([[0, -5], [20, -5]]))
+    crossing = MapChange("log:2", "crossing_added", (8,), 0.0, "", np.zeros((0, 2)), np.array([[5, -6], [9, -6], [9, 0], [5, 0]]))
+    t = outdated_elements([moved], truth, np.eye(4), [crossing, edge], ChangesConfig())
+    assert t.change_type == ["boundary_moved"] and t.change_id == ["log:1"]
 
 
 def _prediction(prior, probs, points, labels=(), scores=(), pts=()):

@@ -16,7 +16,8 @@ The ground truth (:func:`outdated_elements`): a prior element of a sample is out
 one of its points (every ``point_spacing_m`` along it) lies farther than ``outdated_m``
 from every true element of its class in the same sample (the true map's labels, cut by the
 same rule). Its change is the nearest change of the log's list within ``attribution_m``
-(``other`` without one: a side effect, e.g. a centerline moved with its divider).
+that affects its class (:data:`AFFECTS`; else the nearest within that distance: a side
+effect, e.g. a crossing whose outline ends at a moved road edge), ``other`` without one.
 """
 
 from __future__ import annotations
@@ -36,6 +37,18 @@ from m3tr.evaluation.chamfer import chamfer_distance
 from m3tr.geometry import element_points, resample_polyline, transform_points
 
 NDArrayFloat = NDArray[np.float64]
+
+_DIVIDERS = ("divider_dashed", "divider_solid")
+#: The classes of the prior elements each change type makes outdated directly: an outdated
+#: element is explained by the nearest change that affects its class, else by the nearest one.
+AFFECTS: dict[str, tuple[str, ...]] = {
+    "divider_shifted": (*_DIVIDERS, "centerline"),
+    "divider_type_changed": _DIVIDERS,
+    "crossing_removed": ("ped_crossing",),
+    "crossing_added": ("ped_crossing",),
+    "lane_added": (*_DIVIDERS, "centerline"),
+    "boundary_moved": ("boundary", *_DIVIDERS),
+}
 
 
 @dataclass
@@ -98,8 +111,9 @@ def outdated_elements(prior: list[Instance], truth: list[Instance], city_from_eg
             shapely.Point(transform_points(city_from_ego, inst.points)[0, :2])
         near = [(city.distance(g), c) for c, g in where]
         near = [(d_c, c) for d_c, c in near if d_c <= cfg.attribution_m]
-        if near:
-            best = min(near, key=lambda x: x[0])[1]
+        own = [(d_c, c) for d_c, c in near if inst.cls in AFFECTS[c.change_type]]
+        if own or near:
+            best = min(own or near, key=lambda x: x[0])[1]
             kinds.append(best.change_type)
             ids.append(best.change_id)
         else:
