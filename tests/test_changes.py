@@ -268,3 +268,57 @@ def test_the_completed_map_on_the_changed_areas_is_better_with_the_outdated_elem
     assert 0.0 < m["masks"]["detected"]["mAP"] < 1.0
     assert m["differences"]["given - none"]["ci"]["lo"] > 0.9
     assert m["differences"]["detected - given"]["ci"]["hi"] < 0.0
+
+
+def test_the_stages_write_stale_priors_score_them_and_evaluate_on_a_hand_made_log(tmp_path, monkeypatch):
+    """``stale@av2`` then ``changes@<model>`` on the road of :mod:`tests.synthetic_av2_map`
+    driven in lane B, with small random models (plumbing: the numbers mean nothing)."""
+    import json
+
+    import pyarrow.parquet as pq
+    import torch
+
+    import m3tr.changes.stage as stage
+    from m3tr.config import Params
+    from m3tr.model import build_model
+    from m3tr.model.config import ModelConfig
+    from m3tr.training.checkpoint import save_checkpoint
+    from tests.synthetic_av2_map import LOG_ID, pose_row, write_log
+    from tests.training_world import TINY_MODEL
+
+    poses = [pose_row(1_000_000_000 + 500_000_000 * k, float(x), 5.25) for k, x in enumerate(range(35, 66, 5))]
+    write_log(tmp_path / "av2", road_map(), poses)
+    for name, encoder in (("prior_model", "C"), ("baseline", "none")):
+        raw = {**TINY_MODEL, "point_encoder": encoder, "num_queries": 12}
+        torch.manual_seed(0)
+        model, _ = build_model(from_dict(ModelConfig, raw, "test model"))
+        (tmp_path / "models" / name).mkdir(parents=True)
+        save_checkpoint(tmp_path / "models" / name / "best.pt", {"model": model.state_dict(), "config": {"model": raw}})
+    monkeypatch.setattr(stage, "_logs", lambda data_root, split, dataset="av2": [(LOG_ID, "val")])
+    rates = {t: 1.0 for t in CHANGE_TYPES}
+    params = Params({
+        "datasets": {"av2": {"kind": "av2", "root": str(tmp_path / "av2")}},
+        "models": {"prior_model": {"method": "m3tr", "regime": "generalist", "dataset": "av2"},
+                   "baseline": {"method": "maptrv2", "regime": "no_prior", "dataset": "av2"}},
+        "stale": {"rates": rates, "min_spacing_m": 10.0},
+        "changes": {"models": ["prior_model"], "baseline": "baseline", "device": "cpu"},
+        "evaluate": {"bootstrap_samples": 20}, "labels": {},
+    }, "params")
+    summary = stage.write_stale_priors(params, "av2", tmp_path / "data", tmp_path / "stale", tmp_path / "stale.json")
+    assert summary["logs"] == 1 and summary["changes"] >= 2
+    assert json.loads((tmp_path / "stale.json").read_text()) == summary
+    stale_map = next((tmp_path / "stale" / LOG_ID).glob("log_map_archive_*.json"))
+    assert stale_map.name == next((tmp_path / "av2" / "val" / LOG_ID / "map").glob("*.json")).name
+    assert pq.read_table(tmp_path / "stale" / "changes.parquet").num_rows == summary["changes"]
+    metrics = stage.run_changes("prior_model", params, tmp_path / "data", tmp_path / "models", tmp_path / "stale",
+                                tmp_path / "out", tmp_path / "metrics.json", progress=False)
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert written["groups"]["all"]["positives"] == metrics["groups"]["all"]["positives"] > 0
+    assert set(written["changed_areas"]["masks"]) == {"none", "detected", "given"}
+    rows = pq.read_table(tmp_path / "out" / "elements.parquet").to_pylist()
+    assert len(rows) == metrics["elements"] and {r["change_type"] for r in rows} - {"none"}
+    assert (tmp_path / "out" / "changes.png").stat().st_size > 10_000
+    with pytest.raises(ConfigError, match="has no prior queries"):
+        stage.run_changes("baseline", params, tmp_path / "data", tmp_path / "models", tmp_path / "stale",
+                          tmp_path / "out2", tmp_path / "m2.json", progress=False)
+    assert not (tmp_path / "out2").exists()

@@ -47,6 +47,10 @@ def one_dataset_study(params_path: Path, dataset: str) -> None:
     params["models"] = {k: v for k, v in params["models"].items() if v["dataset"] == dataset}
     params["tables"]["datasets"] = [dataset]
     params["complete"]["models"] = [m for m in params["complete"]["models"] if m in params["models"]]
+    params["stale"]["datasets"] = [d for d in params["stale"]["datasets"] if d in params["datasets"]]
+    if params["changes"]["baseline"] not in params["models"]:
+        params["changes"]["models"] = []
+    params["changes"]["models"] = [m for m in params["changes"]["models"] if m in params["models"]]
     params["tables"]["qualitative"]["dataset"] = dataset
     params["tables"]["qualitative"]["scenarios"] = ["boundaries_only", "centerlines_only"]
     params_path.write_text(yaml.safe_dump(params, sort_keys=False))
