@@ -1,8 +1,10 @@
-"""The one AV2 reader (``m3tr.datasets.av2``): the city rule, the map against av2-api, sweeps."""
+"""The one AV2 reader (``m3tr.datasets.av2``): the city rule, the map against av2-api, sweeps,
+TbV logs (the real log in the TbV layout, ``tbv_log`` of ``conftest.py``)."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -10,7 +12,20 @@ import pyarrow.feather as feather
 import pytest
 from av2.map.map_api import ArgoverseStaticMap
 
-from m3tr.datasets.av2 import AV2FormatError, AV2Log, city_from_map_path, list_logs, load_map_json, read_lidar
+from m3tr.datasets.av2 import (
+    MAP_FILE_RE,
+    TBV_LOG_ID_RE,
+    AV2FormatError,
+    AV2Log,
+    city_from_map_path,
+    lidar_timestamps,
+    list_logs,
+    load_map_json,
+    read_calibration,
+    read_lidar,
+    read_poses,
+    tbv_split,
+)
 from synthetic_av2_map import IDS, pose_row, road_map, write_log
 
 
@@ -85,3 +100,51 @@ def test_lidar_columns_in_order(tmp_path):
     assert out.dtype == np.float32 and out.tolist() == [[9, 1], [10, 2]]
     with pytest.raises(AV2FormatError, match=r"1.feather: cannot read columns \['x', 'offset_ns'\]"):
         read_lidar(path, ("x", "offset_ns"))
+
+
+def test_a_tbv_log_reads_as_the_av2_log_it_was_copied_from(tbv_log, real_av2_log):
+    log_id = tbv_log.name
+    assert TBV_LOG_ID_RE.match(log_id) and not TBV_LOG_ID_RE.match(real_av2_log.name)
+    (log,) = list_logs(tbv_log.parent)  # TbV as extracted: no split folders
+    assert log == AV2Log.from_dir(tbv_log) == AV2Log(tbv_log.parent, "", log_id)
+    assert log.log_dir == tbv_log and log.rel_dir == Path(log_id)
+    assert log.map_path.name == f"log_map_archive_{log_id}____PIT_city_47896.json" and log.city == "PIT"
+    assert MAP_FILE_RE.match(log.map_path.name).group(1) == log_id  # the id's own "__" is not the separator
+    _same_map(load_map_json(log.map_path), ArgoverseStaticMap.from_json(log.map_path))
+    ts, poses = read_poses(tbv_log)
+    ref_ts, ref_poses = read_poses(real_av2_log)
+    np.testing.assert_array_equal(ts, ref_ts)
+    np.testing.assert_array_equal(poses, ref_poses)
+    np.testing.assert_array_equal(lidar_timestamps(tbv_log), lidar_timestamps(real_av2_log))
+    assert sorted(read_calibration(tbv_log).intrinsics) == sorted(read_calibration(real_av2_log).intrinsics)
+    # a log in a split folder stays one
+    assert AV2Log.from_dir(real_av2_log) == AV2Log(real_av2_log.parents[1], "val", real_av2_log.name)
+
+
+def test_tbv_splits_are_av2_apis():
+    from av2.datasets.tbv import splits
+
+    for name, ids in (("train", splits.TRAIN), ("val", splits.VAL), ("test", splits.TEST)):
+        assert tbv_split(ids[0]) == name and tbv_split(ids[-1]) == name
+        assert all(TBV_LOG_ID_RE.match(i) for i in ids)
+    assert tbv_split("m3trFixture7fab23507eaf3b7ea39d6__Summer_2020") is None
+
+
+def test_a_tbv_root_converts_to_labels_with_paths_below_it(tbv_log):
+    from m3tr.datasets.config import LabelsConfig
+    from m3tr.datasets.labels import convert_av2
+
+    root = tbv_log.parent
+    result = convert_av2(root, LabelsConfig(), progress=False)
+    assert result.samples.num_rows == 2
+    assert set(result.samples.column("log_id").to_pylist()) == {tbv_log.name}
+    assert set(result.samples.column("original_split").to_pylist()) == {""}
+    for path in result.samples.column("lidar_path").to_pylist():
+        assert path.startswith(f"{tbv_log.name}/sensors/lidar/") and (root / path).is_file()
+    assert result.summary["samples_per_city"] == {"PIT": 2}
+
+
+def test_a_root_without_logs_is_named(tmp_path):
+    (tmp_path / "notes").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"no logs under .*\{train,val,test\}/ nor log folders"):
+        list_logs(tmp_path)

@@ -171,6 +171,22 @@ def test_merged_prior_is_the_map_seen_by_the_patches(world):
     assert {e.cls for e in result.dropped} == {"centerline"}
 
 
+def test_a_tbv_log_is_read_and_completed_like_the_av2_log_it_was_copied_from(world, tbv_log, real_av2_log):
+    from m3tr.completion.local import read_log_samples
+    from m3tr.datasets.config import LabelsConfig
+
+    samples = read_log_samples(tbv_log, LabelsConfig())
+    ref = read_log_samples(real_av2_log, LabelsConfig())
+    assert samples.log_id == tbv_log.name and samples.city == "PIT" and len(samples) == len(ref) == 2
+    assert samples.sample_ids == [f"{tbv_log.name}_{int(t)}" for t in ref.timestamps_ns]
+    np.testing.assert_array_equal(samples.city_from_ego, ref.city_from_ego)
+    assert [p.replace(str(tbv_log), "") for p in samples.lidar_paths] == [p.replace(str(real_av2_log), "")
+                                                                          for p in ref.lidar_paths]
+    result = complete_log(world["model"], tbv_log, next((tbv_log / "map").glob("log_map_archive_*.json")),
+                          DropSpec(classes=("centerline",)), progress=False)
+    assert result.summary["samples"]["n_completed"] == 2 and {e.cls for e in result.dropped} == {"centerline"}
+
+
 def test_lanelet2_prior_gives_the_same_completion(world, tmp_path):
     osm = av2_json_to_osm(world["map"], tmp_path / "prior.osm")
     a = complete_log(world["model"], world["log"], world["map"], DropSpec(classes=("centerline",)), progress=False)

@@ -90,7 +90,7 @@ def read_log_samples(log_dir: str | Path, labels: LabelsConfig) -> LogSamples:
     log_dir = Path(log_dir).resolve()
     if not log_dir.is_dir():
         raise MissingFileError(f"log directory not found: {log_dir}")
-    log = av2.AV2Log(log_dir.parents[1], log_dir.parent.name, log_dir.name)
+    log = av2.AV2Log.from_dir(log_dir)
     ts, poses, valid = log_samples(log, labels)
     if len(ts) == 0:
         raise CompletionInputError(f"{log_dir}: no samples ({labels.sample_source} source: no sweeps under sensors/lidar/)")

@@ -1,6 +1,7 @@
 """Reading Argoverse 2 sensor-dataset logs (real or synthetic) in the official layout.
 
-Layout (``{root}/{split}/{log_id}/``)::
+Layout (``{root}/{split}/{log_id}/``; the Argoverse 2 Map Change dataset, TbV, has the
+same files with its logs directly under the root, ``{root}/{log_id}/``)::
 
     city_SE3_egovehicle.feather            ego poses (timestamp_ns, qw..qz, tx_m..tz_m)
     calibration/egovehicle_SE3_sensor.feather, calibration/intrinsics.feather
@@ -17,6 +18,13 @@ This is the project's one reader of the AV2 layout: the label conversion, the co
 of a log, the geographic split and the nuScenes-layout writer all read logs, poses, sweeps,
 calibration, maps and the city code through it. The city code has one rule
 (:func:`city_from_map_path`): the ``<CITY>`` of the map file name, or an error naming the file.
+
+TbV logs (Lambert & Hays, "Trust, but Verify", NeurIPS 2021 Datasets and Benchmarks) are read
+by the same functions: their ids (``<32 letters or digits>__<Season>_<year>``, e.g.
+``iq1DbXgcmkBLNjBydqZ2b3uAVCESglqa__Summer_2020``) contain ``__``, each log has its own map
+(``map/log_map_archive_<log_id>____<CITY>_city_<n>.json``), their sweeps lack ``offset_ns``
+(never read here). :func:`list_logs` takes a TbV root as it is extracted (no split folders);
+the TbV split of a log is av2-api's (:func:`tbv_split`).
 """
 
 from __future__ import annotations
@@ -47,6 +55,8 @@ CAMERA_DIR = Path("sensors") / "cameras"
 #: ``log_map_archive_<log_id>____<CITY>_city_<n>.json`` (the AV2 map file name).
 MAP_FILE_RE = re.compile(r"^log_map_archive_(.+?)____([A-Za-z0-9]+)_city_(\d+)\.json$")
 MAP_GLOB = "log_map_archive_*.json"
+#: A TbV log id: 32 letters or digits, ``__``, the season and year of the drive.
+TBV_LOG_ID_RE = re.compile(r"^[A-Za-z0-9]{32}__(Spring|Summer|Autumn|Winter)_\d{4}$")
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 
 
@@ -70,13 +80,25 @@ def city_from_map_path(path: str | Path) -> str:
     return match.group(2)
 
 
+def tbv_split(log_id: str) -> str | None:
+    """The TbV split (``train``, ``val``, ``test``) of a log id, from av2-api's lists
+    (``av2.datasets.tbv.splits``); ``None`` for a log that is not one of TbV's."""
+    from av2.datasets.tbv import splits
+
+    for name, ids in (("train", splits.TRAIN), ("val", splits.VAL), ("test", splits.TEST)):
+        if log_id in ids:
+            return name
+    return None
+
+
 @dataclass(frozen=True)
 class AV2Log:
     """One log of an AV2-style dataset root.
 
     Attributes:
         root: the dataset root.
-        split: the original split directory (``train``, ``val`` or ``test``).
+        split: the original split directory (``train``, ``val`` or ``test``); empty for a log
+            directly under the root (TbV's layout, :func:`tbv_split` gives its split).
         log_id: the log directory name.
     """
 
@@ -84,9 +106,23 @@ class AV2Log:
     split: str
     log_id: str
 
+    @classmethod
+    def from_dir(cls, log_dir: str | Path) -> AV2Log:
+        """The log of a log directory: ``{root}/{split}/{log_id}`` where its parent is a
+        split folder, else ``{root}/{log_id}`` (TbV, or a log on its own)."""
+        log_dir = Path(log_dir)
+        if log_dir.parent.name in SPLITS:
+            return cls(log_dir.parents[1], log_dir.parent.name, log_dir.name)
+        return cls(log_dir.parent, "", log_dir.name)
+
+    @property
+    def rel_dir(self) -> Path:
+        """The log directory relative to the root (``{split}/{log_id}`` or ``{log_id}``)."""
+        return Path(self.split) / self.log_id
+
     @property
     def log_dir(self) -> Path:
-        return self.root / self.split / self.log_id
+        return self.root / self.rel_dir
 
     @property
     def map_path(self) -> Path:
@@ -107,23 +143,25 @@ class AV2Log:
 
 
 def list_logs(root: str | Path) -> list[AV2Log]:
-    """All logs under ``root/{train,val,test}/``, sorted by split then log id.
+    """All logs under ``root/{train,val,test}/``, sorted by split then log id; a root without
+    split folders (TbV as extracted): the log directories directly under it (split ``""``).
 
     Raises:
-        FileNotFoundError: ``root`` does not exist or holds no split directory.
+        FileNotFoundError: ``root`` does not exist or holds no log.
     """
     root = Path(root)
     if not root.is_dir():
         raise MissingFileError(f"AV2 dataset root not found: {root}")
-    logs = [
-        AV2Log(root, split, d.name)
-        for split in SPLITS
-        if (root / split).is_dir()
-        for d in sorted((root / split).iterdir())
-        if d.is_dir() and not d.name.startswith(".")
-    ]
+    splits = [split for split in SPLITS if (root / split).is_dir()]
+    if splits:
+        logs = [AV2Log(root, split, d.name) for split in splits for d in sorted((root / split).iterdir())
+                if d.is_dir() and not d.name.startswith(".")]
+    else:
+        logs = [AV2Log(root, "", d.name) for d in sorted(root.iterdir())
+                if d.is_dir() and not d.name.startswith(".") and (d / POSES_FILE).is_file()]
     if not logs:
-        raise MissingFileError(f"{root}: no logs under {root}/{{{','.join(SPLITS)}}}/")
+        raise MissingFileError(f"{root}: no logs under {root}/{{{','.join(SPLITS)}}}/ nor log folders "
+                               f"({POSES_FILE}) directly under it")
     return logs
 
 

@@ -89,7 +89,7 @@ def log_samples(log: av2.AV2Log, cfg: LabelsConfig) -> tuple[np.ndarray, np.ndar
 
 
 def _sensor_paths(log: av2.AV2Log, ts: np.ndarray, source: str):
-    rel = Path(log.split) / log.log_id
+    rel = log.rel_dir
     lidar_ts = av2.lidar_timestamps(log.log_dir)
     lidar_paths: list[str | None] = [None] * len(ts)
     if len(lidar_ts):
