@@ -475,4 +475,5 @@ changes:
   outdated_m: 0.25             # truth: a prior element with a point this far from every true element of its class
   attribution_m: 3.0           # an outdated element's change: the nearest within this distance (else other)
   point_spacing_m: 0.5
+  annotation_m: 2.0            # annotated logs (m3tr changes, TbV): outdated within this of a change of its class
   device: auto

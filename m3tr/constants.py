@@ -100,5 +100,12 @@ CHANGE_TYPES: tuple[str, ...] = (
 CHANGES_IN_PRIOR: tuple[str, ...] = ("divider_shifted", "divider_type_changed", "crossing_removed", "lane_added",
                                      "boundary_moved")
 
+#: Changes that only annotations of real drives have (never made for a stale prior): the lane
+#: geometry or paint changed in a way no type above names (a divider painted or removed, lanes
+#: re-divided; TbV's ``lane_geometry_change`` without such detail, ``m3tr.changes.tbv``).
+ANNOTATED_ONLY_CHANGE_TYPES: tuple[str, ...] = ("lane_geometry_changed",)
+#: Every type a list of changes may hold: the stale priors' and the annotated-only ones.
+ANNOTATED_CHANGE_TYPES: tuple[str, ...] = (*CHANGE_TYPES, *ANNOTATED_ONLY_CHANGE_TYPES)
+
 #: ``change_type`` of a prior element: a change type, ``none`` (current) or ``other`` (outdated, no change near).
-ELEMENT_CHANGE_TYPES: tuple[str, ...] = (*CHANGE_TYPES, "none", "other")
+ELEMENT_CHANGE_TYPES: tuple[str, ...] = (*ANNOTATED_CHANGE_TYPES, "none", "other")

@@ -15,8 +15,8 @@
 | ``completed_map`` | element of a log's merged, completed map | ``m3tr complete`` |
 | ``prior_changes`` | prior element of a sample, its outdated score and decision | ``m3tr complete --detect-changes`` |
 | ``bootstrap`` | scenario x metric x bootstrap resample | ``evaluate`` |
-| ``map_changes`` | change of a log's map (stale prior vs true map) | ``stale`` |
-| ``change_elements`` | prior element of a sample, with its outdated scores and truth | ``changes`` |
+| ``map_changes`` | change of a log's map (stale prior vs true map, or annotated on a real log) | ``stale``, ``m3tr changes`` |
+| ``change_elements`` | prior element of a sample, with its outdated scores and truth | ``changes``, ``m3tr changes`` |
 
 Conventions:
 
@@ -62,7 +62,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from m3tr.constants import CHANGE_TYPES, CLASSES, DECODINGS, ELEMENT_CHANGE_TYPES, SCENARIOS, SPLITS, Decoding
+from m3tr.constants import ANNOTATED_CHANGE_TYPES, CLASSES, DECODINGS, ELEMENT_CHANGE_TYPES, SCENARIOS, SPLITS, Decoding
 from m3tr.errors import MissingFileError, SchemaError
 from m3tr.io import atomic_path
 
@@ -224,8 +224,9 @@ PRIOR_CHANGES = pa.schema(
     ]
 )
 
-#: One row per change of a log's map (:class:`m3tr.changes.stale.MapChange`); points in the
-#: city frame, z = 0 (``prior_points``: as the stale prior has it, ``true_points``: as the road).
+#: One row per change of a log's map (:class:`m3tr.changes.stale.MapChange`, made for a stale
+#: prior or read from annotations, :mod:`m3tr.changes.tbv`); points in the city frame, z = 0
+#: (``prior_points``: as the prior has it, ``true_points``: as the road).
 MAP_CHANGES = pa.schema(
     [
         ("log_id", pa.string()),
@@ -239,9 +240,11 @@ MAP_CHANGES = pa.schema(
     ]
 )
 
-#: One row per prior element of an evaluated sample (:mod:`m3tr.changes.stage`): ``element``
+#: One row per prior element of an evaluated sample (:mod:`m3tr.changes.scoring`): ``element``
 #: its index among the sample's prior elements, ``change_type`` ``none`` (current), a change
-#: type or ``other``; scores NaN where the element was not scored (beyond the queries).
+#: type or ``other``; ``distance_m`` from the true elements of its class (stale priors) or to
+#: the nearest annotated change that outdates its class (annotated logs), capped at 1e6;
+#: scores NaN where the element was not scored (beyond the queries; no baseline given).
 CHANGE_ELEMENTS = pa.schema(
     [
         ("log_id", pa.string()),
@@ -289,7 +292,7 @@ _CATEGORIES: dict[str, tuple[str, ...]] = {
 }
 #: Categorical columns whose allowed values depend on the table.
 _TABLE_CATEGORIES: dict[tuple[str, str], tuple[str, ...]] = {
-    ("map_changes", "change_type"): CHANGE_TYPES,
+    ("map_changes", "change_type"): ANNOTATED_CHANGE_TYPES,
     ("change_elements", "change_type"): ELEMENT_CHANGE_TYPES,
     ("prior_changes", "change"): ("outdated", "current", "dropped", "not_scored"),
 }

@@ -11,12 +11,18 @@ import polars as pl
 import pytest
 
 from m3tr.changes.config import CHANGE_TYPES, ChangesConfig, StaleConfig
-from m3tr.changes.detect import baseline_scores, outdated_elements, prior_model_scores
+from m3tr.changes.detect import (
+    CHANGE_CLASSES,
+    annotated_outdated,
+    baseline_scores,
+    outdated_elements,
+    prior_model_scores,
+)
 from m3tr.changes.evaluate import GROUPS, change_metrics
 from m3tr.changes.stale import MapChange, stale_archive
 from m3tr.completion.local import SamplePrediction
 from m3tr.config import from_dict
-from m3tr.constants import CLASS_INDEX
+from m3tr.constants import ANNOTATED_CHANGE_TYPES, CLASS_INDEX, CLASSES
 from m3tr.datasets.instances import Instance
 from m3tr.errors import ConfigError
 from m3tr.evaluation.bootstrap import BootstrapParams
@@ -140,6 +146,41 @@ def test_an_element_is_outdated_where_the_true_map_has_nothing_of_its_class_near
     assert far.change_type[1] == "other"
 
 
+def test_every_change_type_names_the_classes_it_outdates():
+    assert set(CHANGE_CLASSES) == set(ANNOTATED_CHANGE_TYPES)
+    assert all(set(classes) <= set(CLASSES) for classes in CHANGE_CLASSES.values())
+    assert CHANGE_CLASSES["crossing_added"] == ()  # a gap in the prior: nothing in it is outdated
+
+
+def test_an_annotated_change_outdates_the_prior_elements_of_its_classes_near_it():
+    city_from_ego = np.eye(4)
+    city_from_ego[:3, 3] = [100.0, 50.0, 0.0]
+    to_city = np.array([100.0, 50.0])
+    prior = [_inst("ped_crossing", [[10, -6], [13, -6], [13, 6], [10, 6]], closed=True),
+             _inst("ped_crossing", [[13, 6], [25, 6], [25, 9], [13, 9]], closed=True),  # meets it at a corner
+             _inst("divider_dashed", [[-20, 1.75], [20, 1.75]]),
+             _inst("centerline", [[-20, 0.0], [20, 0.0]]),
+             _inst("boundary", [[-20, -5.0], [20, -5.0]])]
+    drawn = np.array([[10.3, -6], [13.3, -6], [13.3, 6], [10.3, 6]]) + to_city  # hand-drawn, 0.3 m off
+    removed = MapChange("log:0", "crossing_removed", (), 0.0, "", drawn, np.zeros((0, 2)))
+    stretch = np.array([[-10, 1.75], [10, 1.75]]) + to_city
+    retyped = MapChange("log:1", "divider_type_changed", (), 0.0, "", stretch, stretch)
+    t = annotated_outdated(prior, city_from_ego, [removed, retyped])
+    assert t.outdated.tolist() == [True, False, True, False, False]
+    assert t.change_type == ["crossing_removed", "none", "divider_type_changed", "none", "none"]
+    assert t.change_id[:3] == ["log:0", "", "log:1"]
+    assert t.distance_m[0] == 0.0 and t.distance_m[1] == pytest.approx(np.hypot(19 - 13.3, 7.5 - 6))  # its centre
+    assert t.distance_m[3] == np.inf  # no change of a class a centerline has
+    moved = np.array([[-10, 1.0], [10, 1.0]]) + to_city  # repainted 0.75 m to the right
+    shifted = MapChange("log:2", "divider_shifted", (), 0.0, "", moved, moved)
+    t = annotated_outdated(prior, city_from_ego, [shifted])
+    assert t.change_type == ["none", "none", "divider_shifted", "divider_shifted", "none"]  # centerlines move too
+    assert annotated_outdated(prior, city_from_ego, [shifted], ChangesConfig(annotation_m=0.5)).outdated.tolist() == \
+        [False, False, False, False, False]
+    added = MapChange("log:3", "crossing_added", (), 0.0, "", np.zeros((0, 2)), drawn)
+    assert not annotated_outdated(prior, city_from_ego, [added]).outdated.any()  # a gap, not an outdated element
+
+
 def _prediction(prior, probs, points, labels=(), scores=(), pts=()):
     return SamplePrediction(np.asarray(labels, dtype=np.int64), np.asarray(scores, dtype=np.float32),
                             np.asarray(pts, dtype=np.float32).reshape(len(labels), 20, 3), len(probs), 0,
@@ -190,10 +231,19 @@ def test_change_metrics_separate_an_informative_score_from_a_random_one_with_pai
     assert g["score_model"]["precision"] > 0.9 and g["score_model"]["recall"] > 0.9
 
 
+def test_change_metrics_of_chosen_groups_and_of_the_prior_model_alone():
+    m = change_metrics(_elements(), BootstrapParams(samples=20, seed=0), 0.5, groups=("boundary_moved", "all"),
+                       scores=("score_model",))
+    assert list(m["groups"]) == ["boundary_moved", "all"]
+    g = m["groups"]["all"]
+    assert "score_baseline" not in g and "AP_difference" not in g and g["score_model"]["AP"] > 0.95
+    assert m["groups"]["boundary_moved"]["positives"] == 40
+
+
 def test_the_report_section_has_a_row_per_change_type_with_intervals_and_the_figure(tmp_path):
     import json
 
-    from m3tr.changes.stage import _finite
+    from m3tr.changes.evaluate import json_finite
     from m3tr.reports.changes import changes_section
     from m3tr.reports.render import to_markdown
 
@@ -201,7 +251,7 @@ def test_the_report_section_has_a_row_per_change_type_with_intervals_and_the_fig
     metrics = {"model": "m3tr_generalist", "baseline": "maptrv2", "split": "val",
                "changes": {t: 1 for t in CHANGE_TYPES}, **m, "figure": str(tmp_path / "changes.png"), "figure_log": "l"}
     (tmp_path / "metrics").mkdir()
-    (tmp_path / "metrics" / "m3tr_generalist.json").write_text(json.dumps(_finite(metrics), allow_nan=False))
+    (tmp_path / "metrics" / "m3tr_generalist.json").write_text(json.dumps(json_finite(metrics), allow_nan=False))
     table, figures = changes_section(tmp_path / "metrics")
     md = to_markdown(table)
     assert len(table.blocks[0].rows) == len(GROUPS)

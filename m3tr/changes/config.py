@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 from m3tr.config import Ascending, Checked, Range, Unique
-from m3tr.constants import CHANGE_TYPES, CHANGES_IN_PRIOR  # noqa: F401 (the section's vocabulary)
+from m3tr.constants import ANNOTATED_CHANGE_TYPES, CHANGE_TYPES, CHANGES_IN_PRIOR  # noqa: F401 (the section's vocabulary)
 from m3tr.errors import FieldError
 
 
@@ -74,6 +74,9 @@ class ChangesConfig(Checked):
         attribution_m: an outdated element is explained by the nearest change within this
             distance (else its change type is ``other``).
         point_spacing_m: spacing of the points the ground-truth rule tests.
+        annotation_m: ground truth on logs with annotated changes and no true map (TbV): a
+            prior element is outdated when it comes within this distance of an annotated
+            change that outdates its class (:func:`m3tr.changes.detect.annotated_outdated`).
     """
 
     models: Annotated[tuple[str, ...], Unique()] = ("m3tr_generalist",)
@@ -83,4 +86,5 @@ class ChangesConfig(Checked):
     outdated_m: Annotated[float, Range(gt=0.0)] = 0.25
     attribution_m: Annotated[float, Range(gt=0.0)] = 3.0
     point_spacing_m: Annotated[float, Range(gt=0.0)] = 0.5
+    annotation_m: Annotated[float, Range(gt=0.0)] = 2.0
     device: Literal["auto", "cpu", "cuda"] = "auto"

@@ -17,6 +17,14 @@ one of its points (every ``point_spacing_m`` along it) lies farther than ``outda
 from every true element of its class in the same sample (the true map's labels, cut by the
 same rule). Its change is the nearest change of the log's list within ``attribution_m``
 (``other`` without one: a side effect, e.g. a centerline moved with its divider).
+
+On a log whose changes are annotated and that has no true map (TbV,
+:mod:`m3tr.changes.tbv`) the truth comes from the annotations
+(:func:`annotated_outdated`): a prior element is outdated when it comes within
+``annotation_m`` of an annotated change whose type outdates its class
+(:data:`CHANGE_CLASSES`), measured from its centre where the change is an area (a crossing:
+the crossings of one junction touch each other at their corners); its change is the nearest
+such change.
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ from numpy.typing import NDArray
 from m3tr.changes.config import ChangesConfig
 from m3tr.changes.stale import MapChange
 from m3tr.completion.local import SamplePrediction
-from m3tr.constants import CLASS_INDEX, CLASSES
+from m3tr.constants import CLASS_INDEX, CLASSES, DIVIDER_CLASSES
 from m3tr.datasets.instances import Instance
 from m3tr.evaluation.chamfer import chamfer_distance
 from m3tr.geometry import element_points, resample_polyline, transform_points
@@ -105,6 +113,67 @@ def outdated_elements(prior: list[Instance], truth: list[Instance], city_from_eg
         else:
             kinds.append("other")
             ids.append("")
+    return ElementTruth(np.asarray(outdated, dtype=bool), kinds, ids, np.asarray(dist, dtype=np.float64))
+
+
+#: The classes of prior elements that a change of each type outdates, where the truth comes
+#: from annotated changes (:func:`annotated_outdated`): what the stale priors of
+#: :mod:`m3tr.changes.stale` change for each type (a shifted divider moves the centerlines
+#: beside it; an added crossing leaves a gap, nothing in the prior is outdated by it).
+CHANGE_CLASSES: dict[str, tuple[str, ...]] = {
+    "divider_shifted": (*DIVIDER_CLASSES, "centerline"),
+    "divider_type_changed": DIVIDER_CLASSES,
+    "crossing_removed": ("ped_crossing",),
+    "crossing_added": (),
+    "lane_added": (*DIVIDER_CLASSES, "boundary", "centerline"),
+    "boundary_moved": ("boundary",),
+    "lane_geometry_changed": (*DIVIDER_CLASSES, "boundary", "centerline"),
+}
+_CROSSING_CHANGES = ("crossing_removed", "crossing_added")
+
+
+def _change_geometry(change: MapChange) -> shapely.Geometry | None:
+    """Where a change is (city frame): the area of a crossing (the hull of its outline, in any
+    vertex order), else the line through its points."""
+    xy = change.prior_xy if len(change.prior_xy) else change.true_xy
+    if not len(xy):
+        return None
+    if change.change_type in _CROSSING_CHANGES and len(xy) >= 3:
+        return shapely.MultiPoint(xy).convex_hull
+    return shapely.LineString(xy) if len(xy) > 1 else shapely.Point(xy[0])
+
+
+def annotated_outdated(prior: list[Instance], city_from_ego: NDArrayFloat, changes: list[MapChange],
+                       cfg: ChangesConfig = ChangesConfig()) -> ElementTruth:
+    """The ground truth of one sample's prior elements from a log's annotated changes (module docstring).
+
+    Args:
+        prior: the prior's elements of the sample (ego frame).
+        city_from_ego: (4, 4) the sample's pose (changes are in the city frame).
+        changes: the log's annotated changes.
+
+    Returns:
+        Per element: outdated or not, the nearest change that outdates it (``none`` / ``""``
+        for a current element) and its distance to that change (from its centre to an area;
+        inf where no change outdates its class).
+    """
+    where = [(c, g) for c in changes if (g := _change_geometry(c)) is not None]
+    outdated, kinds, ids, dist = [], [], [], []
+    for inst in prior:
+        pts = transform_points(city_from_ego, inst.points)[:, :2]
+        if inst.closed and len(pts) >= 3:
+            city, centre = shapely.LinearRing(pts), shapely.Polygon(pts).centroid
+        else:
+            city = shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
+            centre = city.centroid
+        near = [(float((centre if isinstance(g, shapely.Polygon) else city).distance(g)), c) for c, g in where
+                if inst.cls in CHANGE_CLASSES[c.change_type]]
+        d, best = min(near, key=lambda x: x[0]) if near else (np.inf, None)
+        is_out = best is not None and d <= cfg.annotation_m
+        outdated.append(is_out)
+        kinds.append(best.change_type if is_out else "none")
+        ids.append(best.change_id if is_out else "")
+        dist.append(d)
     return ElementTruth(np.asarray(outdated, dtype=bool), kinds, ids, np.asarray(dist, dtype=np.float64))
 
 

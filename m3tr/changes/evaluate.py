@@ -18,6 +18,8 @@ resample weights the same samples for both scores, so the difference has its own
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import polars as pl
 from sklearn.metrics import average_precision_score
@@ -48,9 +50,12 @@ def _precision_recall(y: np.ndarray, s: np.ndarray, threshold: float, w: np.ndar
     return (tp / flagged if flagged else float("nan")), (tp / pos if pos else float("nan"))
 
 
-def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: float) -> dict:
-    """Per group of :data:`GROUPS`: counts, AP of both scores and of their difference with
-    intervals, precision and recall at ``threshold`` (JSON-ready; APs as fractions)."""
+def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: float,
+                   groups: tuple[str, ...] = GROUPS, scores: tuple[str, ...] = SCORES) -> dict:
+    """Per group (default :data:`GROUPS`; a change type, ``other`` or ``all``): counts, AP of
+    each score and of their difference with intervals, precision and recall at ``threshold``
+    (JSON-ready; APs as fractions). ``scores``: :data:`SCORES` or only ``score_model`` (no
+    baseline: no difference)."""
     scored = elements.filter(pl.col("score_model").is_not_nan())
     samples = sorted(set(scored["sample_id"].to_list()))
     draws = draw(samples, boot) if boot.samples else None
@@ -61,7 +66,7 @@ def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: flo
     cls = np.asarray(scored["cls"].to_list(), dtype=object)
     out: dict = {"elements": int(len(elements)), "scored": int(len(scored)), "samples": len(samples),
                  "threshold": threshold, "bootstrap": None if draws is None else draws.describe(), "groups": {}}
-    for group in GROUPS:
+    for group in groups:
         if group == "all":
             rows = np.ones(len(outdated), dtype=bool)
         else:
@@ -71,7 +76,7 @@ def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: flo
         entry: dict = {"positives": int(y.sum()), "negatives": int((~y).sum()),
                        "classes": sorted(set(cls[rows & outdated].tolist()))}
         reps = {}
-        for score in SCORES:
+        for score in scores:
             s = scored[score].to_numpy()[rows]
             p, r = _precision_recall(y, s, threshold)
             entry[score] = {"AP": _ap(y, s), "precision": p, "recall": r}
@@ -82,9 +87,21 @@ def change_metrics(elements: pl.DataFrame, boot: BootstrapParams, threshold: flo
                 pr = np.array([_precision_recall(y, s, threshold, w) for w in weights])
                 entry[score]["precision_ci"] = interval_dict(pr[:, 0], boot.ci_level)
                 entry[score]["recall_ci"] = interval_dict(pr[:, 1], boot.ci_level)
-        a, b = entry["score_model"]["AP"], entry["score_baseline"]["AP"]
-        entry["AP_difference"] = {"value": a - b if np.isfinite(a) and np.isfinite(b) else float("nan"),
-                                  "ci": interval_dict(reps["score_model"] - reps["score_baseline"], boot.ci_level)
-                                  if len(reps) == 2 else None}
+        if len(scores) == 2:
+            a, b = entry["score_model"]["AP"], entry["score_baseline"]["AP"]
+            entry["AP_difference"] = {"value": a - b if np.isfinite(a) and np.isfinite(b) else float("nan"),
+                                      "ci": interval_dict(reps["score_model"] - reps["score_baseline"], boot.ci_level)
+                                      if len(reps) == 2 else None}
         out["groups"][group] = entry
     return out
+
+
+def json_finite(obj):
+    """``obj`` with every non-finite float as ``None`` (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_finite(v) for v in obj]
+    return obj

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from pathlib import Path
 
 import numpy as np
@@ -25,12 +24,12 @@ import polars as pl
 import pyarrow as pa
 
 from m3tr.changes.config import CHANGE_TYPES, ChangesConfig, StaleConfig
-from m3tr.changes.detect import baseline_scores, outdated_elements, prior_model_scores
-from m3tr.changes.evaluate import change_metrics
+from m3tr.changes.detect import outdated_elements
+from m3tr.changes.evaluate import change_metrics, json_finite
+from m3tr.changes.scoring import elements_frame, load_scoring_models, score_log
 from m3tr.changes.stale import MapChange, stale_archive
 from m3tr.completion.config import DropSpec
-from m3tr.completion.local import read_log_samples, run_model, sample_priors
-from m3tr.completion.pipeline import load_model, resolve_device
+from m3tr.completion.local import read_log_samples, sample_priors
 from m3tr.config import Params
 from m3tr.datasets import av2
 from m3tr.datasets.config import LabelsConfig
@@ -127,17 +126,6 @@ def write_stale_priors(params: Params, dataset: str, data_root: Path, out_root: 
     return summary
 
 
-def _finite(obj):
-    """``obj`` with every non-finite float as ``None`` (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def run_changes(model: str, params: Params, data_root: Path, models_root: Path, stale_root: Path, out_root: Path,
                 metrics_path: Path, progress: bool = True) -> dict:
     """The ``changes@<model>`` stage (module docstring); returns the metrics written.
@@ -154,14 +142,9 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
             raise ConfigError(f"{params.where}:{what}: {name!r} is not a key of models:")
     labels = params.section(LabelsConfig, "labels")
     boot = params.section(EvaluateConfig, "evaluate").bootstrap()
-    dev = resolve_device(cfg.device)
-    prior_model = load_model(models_root / model, dev)
-    baseline = load_model(models_root / cfg.baseline, dev)
-    if not prior_model.cfg.use_prior:
-        raise ConfigError(f"{params.where}:changes.models: {model!r} has no prior queries: it cannot score a prior")
-    if baseline.cfg.use_prior:
-        raise ConfigError(f"{params.where}:changes.baseline: {cfg.baseline!r} has prior queries; the baseline is prior-free")
-    from m3tr.training.pipeline import dataset_kwargs
+    scoring = load_scoring_models(models_root / model, models_root / cfg.baseline, cfg.device,
+                                  f"{params.where}:changes.models: {model!r}",
+                                  f"{params.where}:changes.baseline: {cfg.baseline!r}")
 
     all_changes = read_changes(stale_root / "changes.parquet")
     root = _dataset_root(params)
@@ -176,30 +159,15 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
         stale = load_prior_map(stale_path, None, labels)
         true_map = load_prior_map(lg.map_path, None, labels)
         priors = sample_priors(stale, samples, labels, DropSpec())
-        truths = [sample_instances(true_map.elements, pose, labels, sid).instances
-                  for sid, pose in zip(samples.sample_ids, samples.city_from_ego)]
-        pm = run_model(prior_model, samples, priors, dataset_kwargs(prior_model.cfg), dev, progress)
-        bl = run_model(baseline, samples, priors, dataset_kwargs(baseline.cfg), dev, progress)
         changes = all_changes.get(log_id, [])
-        log_rows = []
-        for s, sid in enumerate(samples.sample_ids):
-            prior = priors[s].kept
-            truth = outdated_elements(prior, truths[s], samples.city_from_ego[s], changes, cfg)
-            m = prior_model_scores(prior, pm[s], prior_model.cfg.num_points, prior_model.cfg.point_dims,
-                                   cfg.displacement_scale_m)
-            b = baseline_scores(prior, bl[s], baseline.cfg.num_points, baseline.cfg.point_dims, cfg.displacement_scale_m)
-            for j, inst in enumerate(prior):
-                log_rows.append({"log_id": log_id, "sample_id": sid, "element": j, "cls": inst.cls,
-                                 "outdated": bool(truth.outdated[j]), "change_type": truth.change_type[j],
-                                 "change_id": truth.change_id[j], "distance_m": float(min(truth.distance_m[j], 1e6)),
-                                 "score_model": float(m[j]), "score_baseline": float(b[j])})
+        truths = [outdated_elements(pr.kept, sample_instances(true_map.elements, pose, labels, sid).instances, pose,
+                                    changes, cfg)
+                  for pr, sid, pose in zip(priors, samples.sample_ids, samples.city_from_ego)]
+        log_rows = score_log(log_id, samples, priors, truths, scoring, cfg, progress)
         rows += log_rows
         if figure_inputs is None or len(changes) > len(figure_inputs[3]):
             figure_inputs = (log_id, samples, priors, changes, log_rows, true_map)
-    elements = pl.DataFrame(rows, schema={"log_id": pl.String, "sample_id": pl.String, "element": pl.Int32,
-                                          "cls": pl.String, "outdated": pl.Boolean, "change_type": pl.String,
-                                          "change_id": pl.String, "distance_m": pl.Float64, "score_model": pl.Float64,
-                                          "score_baseline": pl.Float64})
+    elements = elements_frame(rows)
     metrics = change_metrics(elements, boot, cfg.threshold)
     metrics = {"model": model, "baseline": cfg.baseline, "split": stale_cfg.split,
                "changes": {t: sum(c.change_type == t for cs in all_changes.values() for c in cs) for t in CHANGE_TYPES},
@@ -213,7 +181,7 @@ def run_changes(model: str, params: Params, data_root: Path, models_root: Path, 
                           baseline=cfg.baseline)
             metrics["figure"] = str(out_root / "changes.png")
             metrics["figure_log"] = figure_inputs[0]
-    write_json(metrics_path, _finite(metrics))
+    write_json(metrics_path, json_finite(metrics))
     g = metrics["groups"]["all"]
     log.info("changes@%s: %d outdated of %d scored prior elements; AP %s vs baseline %s", model, g["positives"],
              metrics["scored"], g["score_model"]["AP"], g["score_baseline"]["AP"])
