@@ -6,6 +6,7 @@ Subcommands (each implemented in the library package it belongs to):
 * ``m3tr evaluate``  mAP / mAP^C of a prediction table              (``m3tr.evaluation.cli``)
 * ``m3tr profile``   print a profile's overrides as ``-S`` arguments for ``dvc exp run``
 * ``m3tr complete``  complete an outdated map of a log with a trained model  (``m3tr.completion.cli``)
+* ``m3tr changes``   change detection on logs with annotated map changes (TbV)  (``m3tr.changes.cli``)
 * ``m3tr seeds``     spread of a model's metric over training seeds (DVC experiments) (``m3tr.reports.seeds``)
 
 Every subcommand runs through :func:`m3tr.errors.run_main`: an error a user can cause is
@@ -29,6 +30,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("m3tr.evaluation.cli", "compute mAP and prior-aware mAP^C of a prediction table"),
     "profile": ("m3tr.profiles", "print the dvc exp run -S overrides of a profile"),
     "complete": ("m3tr.completion.cli", "complete an existing, outdated HD map of a log with a trained model"),
+    "changes": ("m3tr.changes.cli", "evaluate change detection on logs with annotated map changes (TbV)"),
     "seeds": ("m3tr.reports.seeds", "spread of a model's mAP^C over training seeds, from 'dvc exp show --json'"),
     "ladder": ("m3tr.reports.ladder", "the claims per training budget: queue the ladder's DVC experiments, summarise them"),
 }

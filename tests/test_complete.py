@@ -13,7 +13,6 @@ import re
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import torch
 
 from m3tr.changes.detect import Detection
 from m3tr.cli import main
@@ -21,27 +20,18 @@ from m3tr.completion.cli import add_arguments, run
 from m3tr.completion.config import DropSpec
 from m3tr.completion.local import CompletionInputError
 from m3tr.completion.pipeline import complete_log
-from m3tr.config import from_dict
 from m3tr.errors import ConfigError, InputError
 from m3tr.maps.geo import GeoOrigin
 from m3tr.maps.lanelet2_osm import load_osm, tag_counts
 from m3tr.maps.prior import av2_json_to_osm
-from m3tr.model import build_model
-from m3tr.model.config import ModelConfig
 from m3tr.schema import read_table
-from m3tr.training.checkpoint import save_checkpoint
 from tests.synthetic_av2_map import IDS, pose_row, road_map, write_log
-from tests.training_world import TINY_MODEL
+from tests.training_world import tiny_model_dir
 
 POSE_X = np.arange(35.0, 66.0, 5.0)
 
 
-def _model_dir(root, **overrides):
-    raw = {**TINY_MODEL, "point_encoder": "C", "o2m_prior": "mmp", "num_queries": 12, **overrides}
-    torch.manual_seed(0)
-    model, _ = build_model(from_dict(ModelConfig, raw, "test model"))
-    save_checkpoint(root / "best.pt", {"model": model.state_dict(), "config": {"model": raw}})
-    return root
+_model_dir = tiny_model_dir
 
 
 @pytest.fixture(scope="module")

@@ -38,6 +38,24 @@ TINY_MODEL = {
 }
 
 
+def tiny_model_dir(root: Path, **overrides) -> Path:
+    """``root/best.pt``: a randomly initialised tiny model (seed 0) of :data:`TINY_MODEL` with
+    prior queries and 12 queries, ``overrides`` on top (e.g. ``point_encoder="none"``: prior-free)."""
+    import torch
+
+    from m3tr.config import from_dict
+    from m3tr.model import build_model
+    from m3tr.model.config import ModelConfig
+    from m3tr.training.checkpoint import save_checkpoint
+
+    raw = {**TINY_MODEL, "point_encoder": "C", "o2m_prior": "mmp", "num_queries": 12, **overrides}
+    torch.manual_seed(0)
+    model, _ = build_model(from_dict(ModelConfig, raw, "test model"))
+    root.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(root / "best.pt", {"model": model.state_dict(), "config": {"model": raw}})
+    return root
+
+
 def _elements(shift: float):
     x = np.linspace(-28, 28, 8)
     line = lambda y: np.stack([x, np.full_like(x, y), np.zeros_like(x)], 1)  # noqa: E731
