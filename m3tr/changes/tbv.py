@@ -265,13 +265,17 @@ def evaluate_annotated(model_dir: str | Path, log_dirs: list[Path], annotations:
 
     Raises:
         TbvAnnotationError: a log without a record in the annotation file.
+        InputError: a log given twice.
         MissingFileError, CompletionInputError, ConfigError: as ``m3tr complete`` (model, log,
             map), and a prior model without prior queries or a baseline with them.
     """
     if map_paths is not None and len(map_paths) != len(log_dirs):
         raise ValueError(f"{len(map_paths)} map(s) for {len(log_dirs)} log(s)")
     logs = [Path(d) for d in log_dirs]
-    ids = [AV2Log.from_dir(d).log_id for d in logs]
+    ids = [d.resolve().name for d in logs]  # as read_log_samples names the log
+    twice = sorted({lid for lid in ids if ids.count(lid) > 1})
+    if twice:
+        raise InputError(f"log(s) {twice} given more than once")
     missing = [lid for lid in ids if lid not in annotations.logs]
     if missing:
         raise TbvAnnotationError(f"{annotations.path}: no record of log(s) {missing}: a log's truth comes from its "
