@@ -145,6 +145,13 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
                       "--out", str(tmp / "c"), "--metrics", str(tmp / "mc"), "--params",
                       str(_params(tmp, complete__merge={"chamfer_m": 0.0}))],
                      "complete.merge.chamfer_m: must be > 0.0, got 0.0"),
+        "stale": ([stage("stale"), "--dataset", "av2", "--data", str(tmp / "empty"), "--out", str(tmp / "st"), "--summary",
+                   str(tmp / "st.json"), "--params", str(_params(tmp, stale__near_m=0.0))],
+                  "stale.near_m: must be > 0.0, got 0.0"),
+        "changes": ([stage("changes"), *model("m3tr_generalist"), "--data", str(tmp / "empty"), "--models", str(tmp / "empty"),
+                     "--stale", str(tmp / "empty"), "--out", str(tmp / "chs"), "--metrics", str(tmp / "chm"), "--params",
+                     str(_params(tmp, changes__annotation_m=0.0))],
+                    "changes.annotation_m: must be > 0.0, got 0.0"),
         "m3tr evaluate": (["-m", "m3tr.cli", "evaluate", "--gt", str(tmp / "gt.parquet"), "--pred", str(tmp / "p.parquet")],
                           "ground-truth table not found"),
         "m3tr show": (["-m", "m3tr.cli", "show", str(tmp / "no_log")], "not an AV2 log directory"),
@@ -156,6 +163,9 @@ def _cases(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "m3tr complete": (["-m", "m3tr.cli", "complete", "--model", str(tmp / "empty"), "--log", str(tmp / "no_log"),
                            "--map", str(tmp / "map.json"), "--drop-classes", "lanes", "--out", str(tmp / "completed")],
                           "--drop-classes: unknown class(es) ['lanes']"),
+        "m3tr changes": (["-m", "m3tr.cli", "changes", "--model", str(tmp / "empty"), "--log", str(tmp / "no_log"),
+                          "--annotations", str(tmp / "no_annotations.json"), "--out", str(tmp / "ch")],
+                         "TbV annotation file not found"),
         "m3tr evaluate --out onto --pred": (evaluate("--gt", tables["gt"], "--pred", tables["pred"], "--out", tables["pred"]),
                                             "is the input --pred; an output may not be, contain or lie inside an input"),
         "m3tr evaluate ground truth twice": (evaluate("--gt", tables["gt_twice"], "--pred", tables["pred"]),
@@ -204,8 +214,9 @@ def runs(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, str]]
 
 COMMANDS = ["code", "check", "generate", "convert_labels", "generate_nuscenes", "convert_labels (nuScenes)", "split", "scenarios",
             "check_data",
-            "base", "train", "evaluate", "tables", "complete", "m3tr evaluate", "m3tr show", "m3tr profile",
-            "m3tr seeds", "m3tr ladder", "m3tr complete", "m3tr evaluate --out onto --pred", "m3tr evaluate ground truth twice",
+            "base", "train", "evaluate", "tables", "complete", "stale", "changes", "m3tr evaluate", "m3tr show", "m3tr profile",
+            "m3tr seeds", "m3tr ladder", "m3tr complete", "m3tr changes", "m3tr evaluate --out onto --pred",
+            "m3tr evaluate ground truth twice",
             "m3tr evaluate 1e39", "m3tr complete --out onto --log", "m3tr complete --min-score nan"]
 
 
