@@ -14,6 +14,8 @@ AP is scikit-learn's ``average_precision_score`` (step-wise, no interpolation); 
 and recall are read at ``changes.threshold``. Intervals: the study's paired bootstrap over
 samples (:func:`m3tr.evaluation.bootstrap.draw`, ``evaluate.bootstrap_*``): every
 resample weights the same samples for both scores, so the difference has its own interval.
+The groups are :data:`GROUPS` on stale priors; annotated logs (:mod:`m3tr.changes.tbv`) have
+their own, and may be scored without a baseline (the prior model's score alone).
 """
 
 from __future__ import annotations

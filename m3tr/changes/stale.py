@@ -49,16 +49,19 @@ _SIDES = ("left", "right")
 
 @dataclass
 class MapChange:
-    """One change of a log's map.
+    """One change of a log's map: made for a stale prior (:func:`stale_archive`) or annotated
+    on a real log (:mod:`m3tr.changes.tbv`).
 
     Attributes:
-        change_id: ``<log_id>:<n>``. change_type: one of :data:`CHANGE_TYPES`.
-        av2_ids: the map elements changed (lane segment, crossing or drivable-area ids).
+        change_id: ``<log_id>:<n>``. change_type: one of :data:`CHANGE_TYPES` (a stale
+            prior's) or :data:`~m3tr.constants.ANNOTATED_ONLY_CHANGE_TYPES` (annotated only).
+        av2_ids: the map elements changed (lane segment, crossing or drivable-area ids; none
+            for an annotated change).
         offset_m: signed lateral displacement (left of the element's direction positive;
-            0 where nothing moved).
+            0 where nothing moved or the displacement is not known).
         detail: what changed in words (e.g. ``DASHED_WHITE -> SOLID_WHITE``).
-        prior_xy: (N, 2) the changed geometry as the stale prior has it (city frame; empty
-            where the prior lacks it). true_xy: (M, 2) as the road has it now.
+        prior_xy: (N, 2) the changed geometry as the prior has it (city frame; empty where
+            the prior lacks it). true_xy: (M, 2) as the road has it now.
     """
 
     change_id: str
