@@ -13,7 +13,6 @@ import re
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import torch
 
 from m3tr.changes.detect import Detection
 from m3tr.cli import main
@@ -21,27 +20,18 @@ from m3tr.completion.cli import add_arguments, run
 from m3tr.completion.config import DropSpec
 from m3tr.completion.local import CompletionInputError
 from m3tr.completion.pipeline import complete_log
-from m3tr.config import from_dict
 from m3tr.errors import ConfigError, InputError
 from m3tr.maps.geo import GeoOrigin
 from m3tr.maps.lanelet2_osm import load_osm, tag_counts
 from m3tr.maps.prior import av2_json_to_osm
-from m3tr.model import build_model
-from m3tr.model.config import ModelConfig
 from m3tr.schema import read_table
-from m3tr.training.checkpoint import save_checkpoint
 from tests.synthetic_av2_map import IDS, pose_row, road_map, write_log
-from tests.training_world import TINY_MODEL
+from tests.training_world import tiny_model_dir
 
 POSE_X = np.arange(35.0, 66.0, 5.0)
 
 
-def _model_dir(root, **overrides):
-    raw = {**TINY_MODEL, "point_encoder": "C", "o2m_prior": "mmp", "num_queries": 12, **overrides}
-    torch.manual_seed(0)
-    model, _ = build_model(from_dict(ModelConfig, raw, "test model"))
-    save_checkpoint(root / "best.pt", {"model": model.state_dict(), "config": {"model": raw}})
-    return root
+_model_dir = tiny_model_dir
 
 
 @pytest.fixture(scope="module")
@@ -169,6 +159,22 @@ def test_merged_prior_is_the_map_seen_by_the_patches(world):
         assert e.points[:, 0].min() == pytest.approx(5.0, abs=1.0) and e.points[:, 0].max() == pytest.approx(95.0, abs=1.0)
         np.testing.assert_allclose(e.points[:, 2], 0.01 * e.points[:, 0], atol=0.02)  # z of the map (z = 0.01 x)
     assert {e.cls for e in result.dropped} == {"centerline"}
+
+
+def test_a_tbv_log_is_read_and_completed_like_the_av2_log_it_was_copied_from(world, tbv_log, real_av2_log):
+    from m3tr.completion.local import read_log_samples
+    from m3tr.datasets.config import LabelsConfig
+
+    samples = read_log_samples(tbv_log, LabelsConfig())
+    ref = read_log_samples(real_av2_log, LabelsConfig())
+    assert samples.log_id == tbv_log.name and samples.city == "PIT" and len(samples) == len(ref) == 2
+    assert samples.sample_ids == [f"{tbv_log.name}_{int(t)}" for t in ref.timestamps_ns]
+    np.testing.assert_array_equal(samples.city_from_ego, ref.city_from_ego)
+    assert [p.replace(str(tbv_log), "") for p in samples.lidar_paths] == [p.replace(str(real_av2_log), "")
+                                                                          for p in ref.lidar_paths]
+    result = complete_log(world["model"], tbv_log, next((tbv_log / "map").glob("log_map_archive_*.json")),
+                          DropSpec(classes=("centerline",)), progress=False)
+    assert result.summary["samples"]["n_completed"] == 2 and {e.cls for e in result.dropped} == {"centerline"}
 
 
 def test_lanelet2_prior_gives_the_same_completion(world, tmp_path):

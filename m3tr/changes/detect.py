@@ -16,8 +16,16 @@ The ground truth (:func:`outdated_elements`): a prior element of a sample is out
 one of its points (every ``point_spacing_m`` along it) lies farther than ``outdated_m``
 from every true element of its class in the same sample (the true map's labels, cut by the
 same rule). Its change is the nearest change of the log's list within ``attribution_m``
-that affects its class (:data:`AFFECTS`; else the nearest within that distance: a side
-effect, e.g. a crossing whose outline ends at a moved road edge), ``other`` without one.
+that affects its class (:data:`CHANGE_CLASSES`; else the nearest within that distance: a
+side effect, e.g. a crossing whose outline ends at a moved road edge), ``other`` without one.
+
+On a log whose changes are annotated and that has no true map (TbV,
+:mod:`m3tr.changes.tbv`) the truth comes from the annotations
+(:func:`annotated_outdated`): a prior element is outdated when it comes within
+``annotation_m`` of an annotated change whose type outdates its class
+(:data:`CHANGE_CLASSES`), measured from its centre where the change is an area (a crossing:
+the crossings of one junction touch each other at their corners); its change is the nearest
+such change.
 """
 
 from __future__ import annotations
@@ -31,25 +39,12 @@ from numpy.typing import NDArray
 from m3tr.changes.config import ChangesConfig
 from m3tr.changes.stale import MapChange
 from m3tr.completion.local import SamplePrediction
-from m3tr.constants import CLASS_INDEX, CLASSES
+from m3tr.constants import CLASS_INDEX, CLASSES, DIVIDER_CLASSES
 from m3tr.datasets.instances import Instance
 from m3tr.evaluation.chamfer import chamfer_distance
 from m3tr.geometry import element_points, resample_polyline, transform_points
 
 NDArrayFloat = NDArray[np.float64]
-
-_DIVIDERS = ("divider_dashed", "divider_solid")
-#: The classes of the prior elements each change type makes outdated directly: an outdated
-#: element is explained by the nearest change that affects its class, else by the nearest one.
-AFFECTS: dict[str, tuple[str, ...]] = {
-    "divider_shifted": (*_DIVIDERS, "centerline"),
-    "divider_type_changed": _DIVIDERS,
-    "crossing_removed": ("ped_crossing",),
-    "crossing_added": ("ped_crossing",),
-    "lane_added": (*_DIVIDERS, "centerline"),
-    "boundary_moved": ("boundary", *_DIVIDERS),
-}
-
 
 @dataclass
 class ElementTruth:
@@ -111,7 +106,7 @@ def outdated_elements(prior: list[Instance], truth: list[Instance], city_from_eg
             shapely.Point(transform_points(city_from_ego, inst.points)[0, :2])
         near = [(city.distance(g), c) for c, g in where]
         near = [(d_c, c) for d_c, c in near if d_c <= cfg.attribution_m]
-        own = [(d_c, c) for d_c, c in near if inst.cls in AFFECTS[c.change_type]]
+        own = [(d_c, c) for d_c, c in near if inst.cls in CHANGE_CLASSES.get(c.change_type, ())]
         if own or near:
             best = min(own or near, key=lambda x: x[0])[1]
             kinds.append(best.change_type)
@@ -119,6 +114,68 @@ def outdated_elements(prior: list[Instance], truth: list[Instance], city_from_eg
         else:
             kinds.append("other")
             ids.append("")
+    return ElementTruth(np.asarray(outdated, dtype=bool), kinds, ids, np.asarray(dist, dtype=np.float64))
+
+
+#: The classes of prior elements that a change of each type outdates: what an outdated element is
+#: explained by (:func:`outdated_elements`) and, where the truth comes
+#: from annotated changes (:func:`annotated_outdated`): what the stale priors of
+#: :mod:`m3tr.changes.stale` change for each type (a shifted divider moves the centerlines
+#: beside it; an added crossing leaves a gap, nothing in the prior is outdated by it).
+CHANGE_CLASSES: dict[str, tuple[str, ...]] = {
+    "divider_shifted": (*DIVIDER_CLASSES, "centerline"),
+    "divider_type_changed": DIVIDER_CLASSES,
+    "crossing_removed": ("ped_crossing",),
+    "crossing_added": (),
+    "lane_added": (*DIVIDER_CLASSES, "boundary", "centerline"),
+    "boundary_moved": ("boundary", *DIVIDER_CLASSES),
+    "lane_geometry_changed": (*DIVIDER_CLASSES, "boundary", "centerline"),
+}
+_CROSSING_CHANGES = ("crossing_removed", "crossing_added")
+
+
+def _change_geometry(change: MapChange) -> shapely.Geometry | None:
+    """Where a change is (city frame): the area of a crossing (the hull of its outline, in any
+    vertex order), else the line through its points."""
+    xy = change.prior_xy if len(change.prior_xy) else change.true_xy
+    if not len(xy):
+        return None
+    if change.change_type in _CROSSING_CHANGES and len(xy) >= 3:
+        return shapely.MultiPoint(xy).convex_hull
+    return shapely.LineString(xy) if len(xy) > 1 else shapely.Point(xy[0])
+
+
+def annotated_outdated(prior: list[Instance], city_from_ego: NDArrayFloat, changes: list[MapChange],
+                       cfg: ChangesConfig = ChangesConfig()) -> ElementTruth:
+    """The ground truth of one sample's prior elements from a log's annotated changes (module docstring).
+
+    Args:
+        prior: the prior's elements of the sample (ego frame).
+        city_from_ego: (4, 4) the sample's pose (changes are in the city frame).
+        changes: the log's annotated changes.
+
+    Returns:
+        Per element: outdated or not, the nearest change that outdates it (``none`` / ``""``
+        for a current element) and its distance to that change (from its centre to an area;
+        inf where no change outdates its class).
+    """
+    where = [(c, g) for c in changes if (g := _change_geometry(c)) is not None]
+    outdated, kinds, ids, dist = [], [], [], []
+    for inst in prior:
+        pts = transform_points(city_from_ego, inst.points)[:, :2]
+        if inst.closed and len(pts) >= 3:
+            city, centre = shapely.LinearRing(pts), shapely.Polygon(pts).centroid
+        else:
+            city = shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
+            centre = city.centroid
+        near = [(float((centre if isinstance(g, shapely.Polygon) else city).distance(g)), c) for c, g in where
+                if inst.cls in CHANGE_CLASSES[c.change_type]]
+        d, best = min(near, key=lambda x: x[0]) if near else (np.inf, None)
+        is_out = best is not None and d <= cfg.annotation_m
+        outdated.append(is_out)
+        kinds.append(best.change_type if is_out else "none")
+        ids.append(best.change_id if is_out else "")
+        dist.append(d)
     return ElementTruth(np.asarray(outdated, dtype=bool), kinds, ids, np.asarray(dist, dtype=np.float64))
 
 
