@@ -493,6 +493,30 @@ def test_deterministic_mode_is_set_without_importing_inductor():
     assert out == ["False", "True", "True", "False"]
 
 
+def test_a_training_process_does_not_import_dynamo(tmp_path):
+    """A training (the pipeline's, with its optimizer, schedule, checkpoints and validation)
+    leaves ``torch._dynamo`` unimported: torch.optim's AdamW imports it on its first call (2.7 s
+    of start-up per training process), the trainer's optimizer does not."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys\n"
+            "from pathlib import Path\n"
+            "sys.path.insert(0, 'tests')\n"
+            "from training_world import make_world\n"
+            "from m3tr.config import Params\n"
+            "from m3tr.training import pipeline\n"
+            "root = Path(sys.argv[1])\n"
+            "params = make_world(root)\n"
+            "params['train'].update(epochs=2, max_steps_per_epoch=2, checkpoint_every_steps=1)\n"
+            "out = pipeline.train_model('m3tr_generalist', Params(params), root / 'data', root / 'models', track=False)\n"
+            "print(out['global_step'], 'torch._dynamo' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout.split()
+    assert out == ["4", "False"]
+
+
 def test_each_plan_file_carries_its_models_training_and_a_stale_one_is_refused(tmp_path):
     """``check`` writes each model's training identity into its plan file, which train@ depends
     on instead of the model:/train:/base:/evaluate: sections: a change of one model's training

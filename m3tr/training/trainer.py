@@ -50,6 +50,7 @@ from m3tr.training.checkpoint import load_checkpoint, rng_state, save_checkpoint
 from m3tr.training.config import TrainConfig
 from m3tr.training.data import collate, to_device
 from m3tr.training.ddp import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object
+from m3tr.training.optim import FusedAdamW
 from m3tr.training.samplers import EpochSampler
 
 log = logging.getLogger(__name__)
@@ -80,11 +81,24 @@ def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict[str, Any]]:
     return groups
 
 
-def build_optimizer(model: nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.AdamW:
-    """AdamW over :func:`param_groups`; the fused kernel (one pass over each parameter
-    instead of a dozen elementwise ops) on the CPU and CUDA, the same update to float rounding."""
+def build_optimizer(model: nn.Module, cfg: TrainConfig, device: torch.device,
+                    torch_optim: bool = False) -> torch.optim.Optimizer:
+    """AdamW over :func:`param_groups` with ``cfg.lr`` and ``cfg.weight_decay``.
+
+    On the CPU and CUDA it is torch's fused kernel (one pass over each parameter instead of
+    a dozen elementwise ops; the plain AdamW's update to float rounding), called by
+    :class:`~m3tr.training.optim.FusedAdamW`: the parameters, moments and steps of
+    ``torch.optim.AdamW(fused=True)`` bitwise, its state-dict format (checkpoints load in
+    either), ``LambdaLR`` and ``GradScaler`` as with torch's, and no import of
+    ``torch._dynamo`` in the process. ``torch_optim`` builds that ``torch.optim.AdamW(fused=True)``
+    instead (the reference of tests and benchmarks); on other devices it is the plain
+    ``torch.optim.AdamW``.
+    """
     fused = torch.device(device).type in ("cpu", "cuda")
-    return torch.optim.AdamW(param_groups(model, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
+    groups = param_groups(model, cfg)
+    if fused and not torch_optim:
+        return FusedAdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
 
 
 def lr_factor(step: int, total_steps: int, cfg: TrainConfig) -> float:
