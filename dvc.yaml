@@ -176,7 +176,7 @@ stages:
             cache: false
   # The shared prior-free base of each dataset (base: section): the maptrv2 preset of model:
   # (no prior), trained once per dataset; every model of the dataset fine-tunes from it
-  # (train@ depends on models/base/<dataset>). With base.enabled: false it trains nothing and
+  # (model@ depends on models/base/<dataset>). With base.enabled: false it trains nothing and
   # writes only models/base/<dataset>/run.json saying so (the paper profile: from scratch).
   base:
     foreach: ${datasets}
@@ -203,19 +203,21 @@ stages:
         - evaluate.max_predictions_per_sample
       outs:
         - models/base/${key}
-  # ---- The study: one train -> evaluate chain per entry of the models: section.
+  # ---- The study: one stage per entry of the models: section, which trains the model, then
+  # predicts and scores it in the same process (docs/architecture.md, "Stage start-up").
   # Each stage reads only its own model's parameters (models.<name>) and plan file plus the
-  # shared sections it uses, so changing one model re-runs only that model's chain and `tables`.
+  # shared sections it uses, so changing one model re-runs only that model's stage and `tables`.
   # data/labels/<dataset>/sensors.parquet stands for the sensor files the samples name (the
   # synthetic world's or a real dataset's, whatever the root).
-  train:
+  model:
     foreach: ${models}
     do:
       cmd: >-
-        python stages/train.py --model ${key} --model-plan reports/plan/${key}.json --data data --models models
+        python stages/model.py --model ${key} --model-plan reports/plan/${key}.json --data data --models models
         --loss-curve plots/train/${key}.json --val-curve plots/val/${key}.json
+        --predictions predictions --metrics metrics --bootstrap bootstrap --curves plots/pr
       deps:
-        - reports/code/train.json
+        - reports/code/model.json
         - reports/plan/${key}.json
         - data/labels/${item.dataset}/samples.parquet
         - data/labels/${item.dataset}/instances.parquet
@@ -225,40 +227,20 @@ stages:
         - data/labels/${item.dataset}/sensors.parquet
         - data/check/${item.dataset}.json
         - models/base/${item.dataset}
-      # The model:, train:, base: and validation evaluate: parameters reach train@ through its
-      # plan file (reports/plan/<model>.json: "training", "base"; m3tr.training.config.training_identity),
+      # The model:, train:, base: and validation evaluate: parameters reach the training through
+      # the plan file (reports/plan/<model>.json: "training", "base"; m3tr.training.config.training_identity),
       # which check rewrites and which changes only with this model's own training: the lock
-      # keeps one hash of them per model instead of a copy of those sections.
-      params:
-        - models.${key}
-      outs:
-        - models/${key}
-        - plots/train/${key}.json
-        - plots/val/${key}.json
-  # Prediction and evaluation in one process (docs/architecture.md, "Stage start-up"): the
-  # model's predictions on the eval split under each of its scenarios (predictions/<model>,
-  # read by tables), then their mAP^C and AP, bootstrap replicates and curves.
-  evaluate:
-    foreach: ${models}
-    do:
-      cmd: >-
-        python stages/evaluate.py --model ${key} --model-plan reports/plan/${key}.json --data data --models models
-        --predictions predictions --metrics metrics --bootstrap bootstrap --curves plots/pr
-      deps:
-        - reports/code/evaluate.json
-        - reports/plan/${key}.json
-        - models/${key}
-        - data/labels/${item.dataset}/samples.parquet
-        - data/labels/${item.dataset}/instances.parquet
-        - data/split/${item.dataset}/sample_splits.parquet
-        - data/scenarios/${item.dataset}/scenarios.parquet
-        - data/scenarios/${item.dataset}/scenario_samples.parquet
-        - data/labels/${item.dataset}/sensors.parquet
+      # keeps one hash of them per model instead of a copy of those sections. predict: and
+      # evaluate: are the evaluation's; a change of them alone re-runs the stage, which restores
+      # the finished training kept in checkpoints/<model>/<fingerprint>/ instead of training again.
       params:
         - models.${key}
         - predict
         - evaluate
       outs:
+        - models/${key}
+        - plots/train/${key}.json
+        - plots/val/${key}.json
         - predictions/${key}
         - bootstrap/${key}.parquet
         - plots/pr/${key}
@@ -377,8 +359,8 @@ stages:
       - reports/figures/study
       - reports/index.html
 
-# Precision-recall curves (evaluate@<model>: per scenario, the mAP^C curve of each class,
-# averaged over the Chamfer thresholds), training loss and validation mAP (train@<model>:
+# Precision-recall curves (model@<model>: per scenario, the mAP^C curve of each class,
+# averaged over the Chamfer thresholds), training loss and validation mAP (model@<model>:
 # per epoch). `dvc plots show` renders them with vega inlined (.dvc/config:
 # plots.html_template = vendor/vega/dvc_plots_offline.html): the page opens offline.
 plots:

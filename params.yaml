@@ -218,7 +218,7 @@ model:
 # Training (m3tr/training/config.py: TrainConfig). AdamW + warm-up/cosine schedule,
 # checkpoints every epoch (checkpoints/<name>/<fingerprint>/ while training: a killed
 # dvc repro / dvc exp run resumes from there), best.pt by validation mAP^C (of tied epochs, the latest).
-# Multi-GPU: torchrun --nproc_per_node N stages/train.py --model NAME.
+# Multi-GPU: torchrun --nproc_per_node N stages/model.py --model NAME ... (rank 0 alone predicts and scores).
 # The default budget is each model's fine-tune from its dataset's shared base (base: below):
 # epochs over the base training samples in the paper's ratios (experts and MapTRv2 24, the AV2
 # generalist 54, the nuScenes generalist 224 vs 110 for experts): 4 epochs of 75 optimizer steps
@@ -251,7 +251,7 @@ train:
   checkpoint_every_steps: 0    # also checkpoint every N optimizer steps (0: per epoch only)
   log_every_steps: 1
   val_every_epochs: 4          # and always after the last epoch: experts validate once, the generalists 3 times
-  val_max_samples: 40          # validation subset (null: the whole val split); evaluate@ uses all
+  val_max_samples: 40          # validation subset (null: the whole val split); model@ scores all
   max_steps_per_epoch: 75      # null: the whole epoch (epoch_over; 672 steps at batch 2 on the default world)
   max_train_samples: null
   best_metric: mAP_C           # mAP_C | mAP (mean over the model's eval scenarios)
@@ -291,7 +291,7 @@ evaluate:
     av2: 3
     nuscenes: 2
   max_predictions_per_sample: null   # top-K by score per sample; null: all
-  split: val                   # val | test: the split evaluate@ predicts and scores
+  split: val                   # val | test: the split model@ predicts and scores
   load_interval: 1             # every n-th sample of each log (time order) of that split; real AV2 as released: 4
                                # (the released val/test configs: load_interval=4, 10 Hz sweeps -> 2.5 Hz)
   # Confidence intervals (m3tr/evaluation/bootstrap.py): paired bootstrap over the split's

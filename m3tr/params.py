@@ -92,7 +92,7 @@ def check_params(params: Params) -> None:
         if missing:
             raise ConfigError(f"{where}:split.datasets: no entry for dataset(s) {missing} of the datasets: section; "
                               f"entries: {sorted(sections['split'].datasets)}")
-    if "evaluate" in sections:  # evaluate@<model> reads the dimensions of its model's dataset
+    if "evaluate" in sections:  # model@<model> scores with the dimensions of its model's dataset
         evaluated = {spec.dataset for spec in load_models(params).values()} if models else set()
         missing = sorted(d for d in evaluated if d not in sections["evaluate"].dims)
         if missing:

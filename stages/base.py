@@ -4,7 +4,7 @@ Reads ``params.yaml`` sections ``base`` (enabled, which checkpoint the models st
 the base's own ``train`` overrides), ``model`` (with the ``maptrv2`` method preset: no
 prior) and ``train``, and the dataset's tables under ``data/``; writes
 ``models/base/<dataset>/checkpoint.pt``, ``best.pt`` and ``run.json``, which every model
-of the dataset starts from (``train@<model>`` depends on this folder). With
+of the dataset starts from (``model@<model>`` depends on this folder). With
 ``base.enabled: false`` it trains nothing and ``run.json`` says so. It first reads the
 base's plan file, which the ``check`` stage writes (:func:`m3tr.study.planned_base`). While
 it trains, the resume state is in ``checkpoints/base/<dataset>/<fingerprint>/``: a killed

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import shutil
 from typing import get_args
 
 import numpy as np
@@ -215,7 +217,8 @@ def test_killed_training_resumes_to_the_same_weights(world, tmp_path, monkeypatc
     params["model"]["dropout"] = 0.1  # random streams must be restored too
     params["train"].update(epochs=2, checkpoint_every_steps=2, batch_size=2)
     name = "m3tr_generalist"  # 11 pairs: 6 steps per epoch
-    ref = pipeline.train_model(name, Params(params), root / "data", tmp_path / "ref", track=False)
+    ref = pipeline.train_model(name, Params(params), root / "data", tmp_path / "ref", track=False,
+                               checkpoints_root_dir=tmp_path / "ref_checkpoints")  # its finished state apart
 
     def kill_at(step):
         def hook(s):
@@ -236,16 +239,74 @@ def test_killed_training_resumes_to_the_same_weights(world, tmp_path, monkeypatc
     assert out["step_losses"] == ref["step_losses"][8:]
     _assert_same_weights(_weights(tmp_path / "ref" / name / "checkpoint.pt"), _weights(tmp_path / "run" / name / "checkpoint.pt"))
     _assert_same_weights(_weights(tmp_path / "ref" / name / "best.pt"), _weights(tmp_path / "run" / name / "best.pt"))
-    assert not (tmp_path / "checkpoints").exists()  # finished: the resume state is gone
+    # finished: the resume state holds the finished training, marked as such
+    assert (work[0] / pipeline.FINISHED).is_file() and out["restored_from"] is None
     # a finished training with the same parameters and data does not train again
     again = pipeline.train_model(name, Params(params), root / "data", tmp_path / "run", track=False)
-    assert again["step_losses"] == [] and again["global_step"] == 12
+    assert again["step_losses"] == [] and again["global_step"] == 12 and again["restored_from"] == str(work[0])
     # other code (e.g. a changed model) or another configuration start afresh
     monkeypatch.setattr(pipeline, "code_fingerprint", lambda: "other code")
     assert len(pipeline.train_model(name, Params(params), root / "data", tmp_path / "run", track=False)["step_losses"]) == 12
     params["train"]["lr"] = 1e-4
     fresh = pipeline.train_model(name, Params(params), root / "data", tmp_path / "run", track=False)
     assert len(fresh["step_losses"]) == 12
+    # only the latest finished training of the model is kept
+    kept = list((tmp_path / "checkpoints" / name).iterdir())
+    assert len(kept) == 1 and (kept[0] / pipeline.FINISHED).is_file() and kept[0].name != work[0].name
+
+
+def _train_once(world, tmp_path, **train):
+    root, params = world
+    params = copy.deepcopy(params)
+    params["train"].update(epochs=1, max_steps_per_epoch=2, val_every_epochs=0, **train)
+    out = pipeline.train_model("maptrv2", Params(params), root / "data", tmp_path / "models", track=False)
+    assert len(out["step_losses"]) == 2
+    (kept,) = (tmp_path / "checkpoints" / "maptrv2").iterdir()
+    return params, out, kept
+
+
+def test_a_finished_training_is_restored_into_its_deleted_outputs(world, tmp_path, caplog):
+    """What a re-run of model@<model> for its evaluation's parameters alone does: DVC has deleted
+    models/<model>/; the kept finished state puts the same files back (hard links where the file
+    system allows) and nothing trains."""
+    root, _ = world
+    params, first, kept = _train_once(world, tmp_path)
+    out_dir = tmp_path / "models" / "maptrv2"
+    written = {f.name: f.read_bytes() for f in out_dir.iterdir()}
+    assert set(written) == {"checkpoint.pt", "best.pt", "run.json", "config.json"}
+    mtime = (kept / "checkpoint.pt").stat().st_mtime_ns
+    shutil.rmtree(out_dir)
+    with caplog.at_level("INFO", logger="m3tr.training.pipeline"):
+        again = pipeline.train_model("maptrv2", Params(params), root / "data", tmp_path / "models", track=False)
+    assert again["step_losses"] == [] and again["restored_from"] == str(kept)
+    assert again["history"] == first["history"] and again["global_step"] == first["global_step"]
+    assert {f.name: f.read_bytes() for f in out_dir.iterdir()} == written
+    assert (kept / "checkpoint.pt").stat().st_mtime_ns == mtime  # the kept state is not rewritten
+    assert os.path.samefile(kept / "best.pt", out_dir / "best.pt")  # a link, not a second copy (tmp is one file system)
+    assert "restored from" in caplog.text
+
+
+@pytest.mark.parametrize("damage", ["truncated checkpoint", "other fingerprint", "bad marker"])
+def test_a_damaged_kept_training_is_ignored_and_the_model_trains(world, tmp_path, caplog, damage):
+    root, _ = world
+    params, _, kept = _train_once(world, tmp_path)
+    shutil.rmtree(tmp_path / "models" / "maptrv2")
+    if damage == "truncated checkpoint":
+        data = (kept / "best.pt").read_bytes()
+        (kept / "best.pt").unlink()  # not the output's inode: the kept file alone is damaged
+        (kept / "best.pt").write_bytes(data[: len(data) // 2])
+    elif damage == "other fingerprint":
+        state = torch.load(kept / "checkpoint.pt", weights_only=True)
+        (kept / "checkpoint.pt").unlink()
+        torch.save({**state, "fingerprint": "0" * 32}, kept / "checkpoint.pt")
+    else:
+        (kept / pipeline.FINISHED).write_text(json.dumps({"fingerprint": kept.name, "files": ["../../params.yaml"]}))
+    with caplog.at_level("WARNING", logger="m3tr.training.pipeline"):
+        again = pipeline.train_model("maptrv2", Params(params), root / "data", tmp_path / "models", track=False)
+    assert "kept finished training in" in caplog.text and "is ignored" in caplog.text
+    assert len(again["step_losses"]) == 2 and again["restored_from"] is None
+    assert (kept / pipeline.FINISHED).is_file()  # trained again and kept afresh
+    pipeline.load_trained(tmp_path / "models" / "maptrv2")
 
 
 def test_tied_validations_keep_the_latest_epoch_as_best(world, tmp_path, monkeypatch):

@@ -15,7 +15,7 @@ Rungs (``--scales``, ``--base-scales``):
   fine-tunes at 1x.
 
 ``m3tr ladder queue`` queues one experiment per rung (``dvc exp run --queue -n ladder-<rung>``
-with the overrides, targets the claim models' ``evaluate@`` stages, so nothing else runs) and
+with the overrides, targets the claim models' ``model@`` stages, so nothing else runs) and
 ``dvc queue start`` runs them one after the other; ``--dry-run`` prints the commands instead.
 ``m3tr ladder summarise`` reads each finished rung's metrics and bootstrap replicates from its
 experiment (``dvc.api``: the metrics from git, the replicates from the DVC cache) and writes
@@ -121,7 +121,7 @@ def queue_command(rung: Rung, models: dict[str, int], base: int) -> list[str]:
             cmd += ["-S", f"++models.{name}.train.max_steps_per_epoch={steps * rung.scale}"]
     if rung.base_scale != 1:
         cmd += ["-S", f"base.train.max_steps_per_epoch={base * rung.base_scale}"]
-    return cmd + [f"evaluate@{name}" for name in models]
+    return cmd + [f"model@{name}" for name in models]
 
 
 def run_queue(args: argparse.Namespace) -> int:

@@ -139,7 +139,7 @@ def load_metrics(paths: ReportPaths, names: list[str]) -> dict[str, dict[str, An
     out = {}
     for name in names:
         path = paths.metrics / f"{name}.json"
-        data = read_json(path, f"metrics of model {name!r} not found (run evaluate@{name})")
+        data = read_json(path, f"metrics of model {name!r} not found (run dvc repro model@{name})")
         if not isinstance(data.get("scenarios"), dict):
             raise InputError(f"{path}: key 'scenarios' missing or not a mapping (metrics file contract)")
         out[name] = data
@@ -163,7 +163,7 @@ def load_replicates(paths: ReportPaths, metrics: dict[str, dict[str, Any]]) -> d
         if not path.is_file():
             raise MissingFileError(
                 f"{path}: bootstrap replicates of model {name!r} not found, but {paths.metrics / (name + '.json')} "
-                f"names bootstrap draws (run evaluate@{name})"
+                f"names bootstrap draws (run dvc repro model@{name})"
             )
         out[name] = Replicates(read_replicates(path), str(boot["digest"]), float(boot["ci_level"]))
     return out

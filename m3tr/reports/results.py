@@ -257,7 +257,7 @@ def _recorded(results: StudyResults, models: Iterable[PlannedModel]) -> tuple[di
 
 
 def _unrecorded(names: list[str]) -> str:
-    return f"not recorded for {', '.join(names)} (metrics file without a training record: re-run evaluate@<model>)"
+    return f"not recorded for {', '.join(names)} (metrics file without a training record: re-run model@<model>)"
 
 
 def training_note(results: StudyResults, models: Iterable[PlannedModel]) -> str:

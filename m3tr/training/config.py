@@ -322,7 +322,7 @@ def check_base(params: Params, specs: dict[str, ModelSpec]) -> None:
 #: ``train:`` keys that do not change the weights (not part of :func:`training_identity`).
 NEUTRAL_TRAIN_KEYS = ("num_workers", "log_every_steps", "device", "mlflow")
 #: The ``evaluate:`` keys the validation reads (it picks ``best.pt``); the split and the
-#: bootstrap settings are read by ``evaluate@`` only and change no weights.
+#: bootstrap settings are read by the evaluation only and change no weights.
 VALIDATION_EVALUATE_KEYS = ("thresholds_m", "num_sample_points", "dims", "max_predictions_per_sample")
 
 
@@ -334,11 +334,14 @@ def training_identity(spec: ModelSpec, model_raw: dict[str, Any] | None, train: 
     validation's ``evaluate:`` keys (:data:`VALIDATION_EVALUATE_KEYS`).
 
     The ``check`` stage writes it into each model's plan file (``training``), which is what
-    ``train@<model>`` depends on instead of the ``model:``, ``train:``, ``base:`` and
-    ``evaluate:`` sections: the plan changes only when the model's own training does, and
+    ``model@<model>`` depends on for its training instead of the ``model:``, ``train:`` and
+    ``base:`` sections: the plan changes only when the model's own training does, and
     ``dvc.lock`` holds one hash per model instead of a copy of those sections (the tiny
-    study's lock a fifth shorter; DVC rewrites the whole lock after every stage). The training's resume fingerprint
-    hashes the same mapping (:func:`m3tr.training.pipeline.fingerprint`).
+    study's lock a fifth shorter; DVC rewrites the whole lock after every stage). The stage
+    also depends on the whole ``predict:`` and ``evaluate:`` sections, for its evaluation; the
+    training's resume fingerprint hashes the same mapping
+    (:func:`m3tr.training.pipeline.fingerprint`), so a re-run for the evaluation's keys alone
+    finds its finished training kept under that fingerprint and does not train again.
     """
     evaluate = params.get("evaluate") if params is not None else None
     if isinstance(evaluate, dict):

@@ -1,6 +1,6 @@
 """Multi-process training through ``torchrun`` and DistributedDataParallel.
 
-``torchrun --nproc_per_node N stages/train.py ...`` (or ``--nnodes`` for several nodes)
+``torchrun --nproc_per_node N stages/model.py ...`` (or ``--nnodes`` for several nodes)
 sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK`` and the rendezvous address;
 :func:`init_distributed` reads them and joins the process group (``nccl`` on CUDA,
 ``gloo`` on the CPU). Without them training runs as one process. Only rank 0 logs,

@@ -1,5 +1,4 @@
-"""Train and predict one entry of the ``models:`` section (what ``stages/train.py`` and
-``stages/evaluate.py`` call).
+"""Train and predict one entry of the ``models:`` section (what ``stages/model.py`` calls).
 
 Outputs of :func:`train_model` under ``<models_root>/<name>/``: ``checkpoint.pt`` (the
 final training state), ``best.pt`` (weights of the best validation epoch + the model
@@ -9,12 +8,22 @@ writes ``<predictions_root>/<name>/predictions.parquet``.
 A training in progress keeps its resume state outside those outputs, in
 ``<checkpoints_root>/<name>/<fingerprint>/`` (``checkpoint.pt``, ``best.pt``; default
 ``checkpoints/`` beside ``models/``, in the repository itself for a queued ``dvc exp run``):
-DVC deletes ``models/<name>`` before it re-runs ``train@<name>``, so a killed ``dvc repro``
+DVC deletes ``models/<name>`` before it re-runs ``model@<name>``, so a killed ``dvc repro``
 or ``dvc exp run`` resumes from there on the next run of the same command. The folder is
 named by :func:`fingerprint`, the identity of everything the training reads (its
 parameters, the stage's tables and sensor files, the code), so a checkpoint of other
-parameters or data is never resumed. When the training has finished and its outputs are
-written, the folder is removed.
+parameters or data is never resumed.
+
+When a model's training has finished, the folder keeps the finished state: the files of
+``models/<name>/`` (hard links where the file system allows, so no second copy on disk)
+and ``finished.json`` naming them and the fingerprint, written last. The next
+:func:`train_model` of the same fingerprint (``model@<name>`` re-run because only
+``predict:`` or ``evaluate:`` changed) restores ``models/<name>/`` from it instead of
+training (:func:`restore_finished`); a kept state that does not load or is of another
+fingerprint is logged, removed and trained again. Only the latest finished fingerprint of a
+model is kept: a training that finishes removes the finished states of its other
+fingerprints (interrupted ones stay, to be resumed, and are logged). The base keeps none:
+``base@<dataset>`` re-runs only when its training does.
 
 The shared prior-free base of a dataset (the ``base:`` section) trains the same way with
 :func:`train_base` into ``<models_root>/base/<dataset>/`` (resume state in
@@ -62,7 +71,7 @@ from m3tr.training.config import (
     training_identity,
 )
 from m3tr.training.data import MapDataset, MapTables, TablePaths
-from m3tr.training.ddp import DistContext, init_distributed
+from m3tr.training.ddp import DistContext, broadcast_object, init_distributed
 from m3tr.training.predict import predict
 from m3tr.training.samplers import regime_pairs
 from m3tr.training.trainer import BEST, CHECKPOINT, Trainer, seed_everything
@@ -195,7 +204,7 @@ def build_train_set(job: Job, tables: MapTables) -> MapDataset:
 
 
 #: Source files whose code defines what a checkpoint means (model, losses, matching, data,
-#: loop, validation metric, parsing): the library code ``train@<model>`` depends on.
+#: loop, validation metric, parsing): the library code a training depends on.
 _CODE_ROOT = Path(__file__).resolve().parents[1]
 _CODE_FILES = ("model", "training", "evaluation", "geometry.py", "datasets/av2.py",
                "datasets/nuscenes.py", "datasets/sensors.py", "study.py", "schema.py", "config.py", "constants.py")
@@ -245,7 +254,8 @@ def fingerprint(job: Job, tables: MapTables | None = None, params: Params | None
     ``model:`` and ``train:`` sections as the model sees them, the validation's ``evaluate:``
     keys), the contents of :meth:`Job.input_files`, the sizes of the
     sensor files (:func:`sensor_fingerprint`, with ``tables``) and the code
-    (:func:`code_fingerprint`) -- the parameters and dependencies of ``train@<model>``.
+    (:func:`code_fingerprint`) -- the training's part of the parameters and dependencies of
+    ``model@<model>``.
     """
     blob = json.dumps(training_identity(job.spec, job.model_raw, job.train, params), sort_keys=True)
     parts = [blob] + [_file_digest(p) for p in job.input_files()]
@@ -265,6 +275,63 @@ def checkpoints_root(models_root: str | Path) -> Path:
 def checkpoint_dir(name: str, fp: str, root: str | Path) -> Path:
     """``<root>/<name>/<fingerprint>/``: the resume state of one training."""
     return Path(root) / name / fp
+
+
+#: The marker of a finished training's kept state (written last): its fingerprint and files.
+FINISHED = "finished.json"
+#: The files of ``models/<name>/`` a finished training keeps beside its resume state.
+KEPT_FILES = (CHECKPOINT, BEST, "run.json", "config.json", tracking.RECORD)
+
+
+def restore_finished(name: str, out_dir: Path, work_dir: Path, fp: str) -> dict[str, Any] | None:
+    """``out_dir`` restored from the finished training kept in ``work_dir`` (fingerprint ``fp``).
+
+    The kept files are linked into ``out_dir`` (copied where hard links fail), replacing
+    files of the same name there; nothing else in ``out_dir`` is touched.
+
+    Returns:
+        The kept ``run.json`` (the training's summary); None when ``work_dir`` holds no finished
+        training, or one that does not load or is of another fingerprint (logged and removed:
+        the training then runs).
+    """
+    marker = work_dir / FINISHED
+    if not marker.is_file():
+        return None
+    try:
+        kept = json.loads(marker.read_text())
+        if not isinstance(kept, dict) or kept.get("fingerprint") != fp:
+            raise InputError(f"{marker}: written for fingerprint {kept.get('fingerprint') if isinstance(kept, dict) else kept!r}")
+        files = kept.get("files")
+        if not isinstance(files, list) or not set(files) <= set(KEPT_FILES) or "run.json" not in files:
+            raise InputError(f"{marker}: files {files!r} are not a finished training's (some of {list(KEPT_FILES)})")
+        for file_name in (CHECKPOINT, BEST):
+            if file_name in files and load_checkpoint(work_dir / file_name, require=("model",)).get("fingerprint") != fp:
+                raise InputError(f"{work_dir / file_name}: written for another fingerprint")
+        summary = json.loads((work_dir / "run.json").read_text())
+        if not isinstance(summary, dict) or not isinstance(summary.get("history"), list):
+            raise InputError(f"{work_dir / 'run.json'}: not a training's run.json (no history)")
+    except (InputError, OSError, ValueError) as err:
+        log.warning("%s: the kept finished training in %s is ignored and removed (%s); training again", name, work_dir, err)
+        shutil.rmtree(work_dir, ignore_errors=True)
+        return None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for file_name in files:
+        _link_or_copy(work_dir / file_name, out_dir / file_name)
+    log.info("%s: the finished training of fingerprint %s restored from %s (nothing to train)", name, fp, work_dir)
+    return summary
+
+
+def _keep_finished(name: str, out_dir: Path, work_dir: Path, fp: str) -> None:
+    """Keep the outputs of the finished training in ``work_dir`` (see :func:`restore_finished`),
+    then remove the finished states of the model's other fingerprints."""
+    files = [f for f in KEPT_FILES if (out_dir / f).is_file()]
+    for file_name in files:
+        _link_or_copy(out_dir / file_name, work_dir / file_name)
+    write_json(work_dir / FINISHED, {"fingerprint": fp, "files": files})
+    for other in sorted(work_dir.parent.iterdir()):
+        if other.is_dir() and other.name != fp and (other / FINISHED).is_file():
+            shutil.rmtree(other, ignore_errors=True)
+            log.info("%s: the finished training of fingerprint %s removed (only the latest is kept)", name, other.name)
 
 
 def _seed_from_outputs(out_dir: Path, work_dir: Path, fp: str) -> None:
@@ -371,17 +438,20 @@ def train_model(
         on_step: hook called after every optimizer step.
         ctx: DDP context (default: from the ``torchrun`` environment).
         checkpoints_root_dir: root of the resume state (default :func:`checkpoints_root`);
-            the training resumes from ``<root>/<name>/<fingerprint>/checkpoint.pt``.
+            the training resumes from ``<root>/<name>/<fingerprint>/checkpoint.pt``, or, when
+            that folder keeps a finished training, restores ``<models_root>/<name>/`` from it
+            without training (:func:`restore_finished`).
 
     Returns:
         The content of ``run.json`` (also written, by rank 0) plus ``step_losses`` (the
-        loss of every optimizer step of this call) and ``resumed_from_step`` (None for a
-        fresh start).
+        loss of every optimizer step of this call), ``resumed_from_step`` (None for a
+        fresh start) and ``restored_from`` (the kept finished state restored instead of
+        training, else None).
     """
     job = resolve_job(name, params, data_root)
     job = dataclasses.replace(job, init_from=base_checkpoint(job.spec.dataset, params, models_root))
     return _train_job(job, params, Path(models_root) / name, models_root, track, evaluate, on_step, ctx,
-                      checkpoints_root_dir)
+                      checkpoints_root_dir, keep_finished=True)
 
 
 def train_base(
@@ -422,8 +492,10 @@ def train_base(
 
 def _train_job(job: Job, params: Params, out_dir: Path, models_root: str | Path, track: bool, evaluate: EvaluateFn | None,
                on_step: Callable[[int], None] | None, ctx: DistContext | None,
-               checkpoints_root_dir: str | Path | None) -> dict[str, Any]:
-    """Train ``job`` into ``out_dir`` (what :func:`train_model` and :func:`train_base` share)."""
+               checkpoints_root_dir: str | Path | None, keep_finished: bool = False) -> dict[str, Any]:
+    """Train ``job`` into ``out_dir`` (what :func:`train_model` and :func:`train_base` share);
+    with ``keep_finished``, restore it from a kept finished training of its fingerprint
+    instead, and keep the finished state when it has trained."""
     name = job.name
     ctx = ctx or init_distributed(job.train.device)
     model_cfg = job.model_config
@@ -432,6 +504,10 @@ def _train_job(job: Job, params: Params, out_dir: Path, models_root: str | Path,
     fp = fingerprint(job, tables, params)
     root = Path(checkpoints_root_dir) if checkpoints_root_dir is not None else checkpoints_root(models_root)
     work_dir = checkpoint_dir(name, fp, root)
+    if keep_finished:
+        restored = broadcast_object(restore_finished(name, out_dir, work_dir, fp) if ctx.is_main else None, ctx)
+        if restored is not None:
+            return {**restored, "step_losses": [], "resumed_from_step": None, "restored_from": str(work_dir)}
     if ctx.is_main:
         _prepare_work_dir(name, out_dir, work_dir, fp, root)
 
@@ -454,8 +530,13 @@ def _train_job(job: Job, params: Params, out_dir: Path, models_root: str | Path,
     summary["init"] = init
     if ctx.is_main:
         _write_outputs(out_dir, work_dir, summary, config, run)
+        if keep_finished:
+            _keep_finished(name, out_dir, work_dir, fp)
+        else:
+            _remove_work_dir(work_dir)
     summary["step_losses"] = result.step_losses
     summary["resumed_from_step"] = result.resumed_from_step
+    summary["restored_from"] = None
     return summary
 
 
@@ -477,7 +558,8 @@ def _init_from(model: torch.nn.Module, path: Path) -> dict[str, Any]:
 def _prepare_work_dir(name: str, out_dir: Path, work_dir: Path, fp: str, root: Path) -> None:
     """Seed the resume state from the outputs of an identical finished run; log interrupted others."""
     _seed_from_outputs(out_dir, work_dir, fp)
-    others = sorted(d.name for d in (root / name).glob("*") if d.is_dir() and d.name != fp)
+    others = sorted(d.name for d in (root / name).glob("*")
+                    if d.is_dir() and d.name != fp and not (d / FINISHED).is_file())
     if others:
         log.info("%s: %d interrupted training(s) of other parameters or data kept in %s (delete to free space)",
                  name, len(others), root / name)
@@ -538,8 +620,7 @@ def _run_summary(job: Job, tables: MapTables, train_set: MapDataset, trainer: Tr
 
 def _write_outputs(out_dir: Path, work_dir: Path, summary: dict[str, Any], config: dict[str, Any],
                    run: tracking.Run) -> None:
-    """The DVC output ``models/<name>/`` (checkpoints, ``run.json``, ``config.json``), logged to the
-    run; the resume state is removed (nothing is left to resume)."""
+    """The DVC output ``models/<name>/`` (checkpoints, ``run.json``, ``config.json``), logged to the run."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for file_name in (CHECKPOINT, BEST):
         if (work_dir / file_name).is_file():
@@ -552,6 +633,11 @@ def _write_outputs(out_dir: Path, work_dir: Path, summary: dict[str, Any], confi
     run.end()
     if isinstance(run, tracking.RecordedRun):  # replayed into MLflow by the tables stage
         shutil.copyfile(run.path, out_dir / tracking.RECORD)
+
+
+def _remove_work_dir(work_dir: Path) -> None:
+    """The resume state of a finished training removed (nothing is left to resume), and its
+    parent folders where empty."""
     shutil.rmtree(work_dir, ignore_errors=True)
     for empty in (work_dir.parent, work_dir.parent.parent):
         try:
