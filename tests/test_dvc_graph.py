@@ -21,7 +21,7 @@ from conftest import REPO
 from import_graph import closure, module_file
 
 BIN = Path(sys.executable).parent
-GUARDED = ("train", "evaluate", "complete")
+GUARDED = ("model", "complete")
 
 
 @lru_cache(maxsize=1)
@@ -117,7 +117,7 @@ def test_the_code_stage_comes_first_and_reads_all_the_code():
 
 def test_the_check_can_fail():
     """A stage whose manifest lacks one of the modules it imports is reported."""
-    stage = stages()["evaluate@maptrv2"]
+    stage = stages()["model@maptrv2"]
     script = _script(stage["cmd"])
     deps = [d for d in _code_deps(stage) if d != "m3tr/study.py"]
     assert "m3tr.study" in closure(script)
@@ -203,8 +203,34 @@ def test_per_dataset_stages_follow_the_datasets_section():
     assert graph["split"]["foreach"] == graph["scenarios"]["foreach"] == graph["base"]["foreach"] == "${datasets}"
 
 
+def test_one_stage_per_model_trains_predicts_and_scores_it():
+    """Each model has one stage, ``model@<model>`` (``stages/model.py``): the training's deps
+    (its plan file, its dataset's tables, sensor manifest, data check and base) and the
+    evaluation's, the training's parameters through the plan file and the evaluation's
+    sections whole, the outputs of both and its metrics file uncached."""
+    params = yaml.safe_load((REPO / "params.yaml").read_text())
+    graph = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
+    assert "train" not in graph and "evaluate" not in graph and graph["model"]["foreach"] == "${models}"
+    assert sorted(n.split("@")[1] for n in stages() if n.startswith("model@")) == sorted(params["models"])
+    metrics = graph["model"]["do"]["metrics"]
+    assert metrics == [{"metrics/${key}.json": {"cache": False}}]
+    for name, spec in params["models"].items():
+        stage, ds = stages()[f"model@{name}"], spec["dataset"]
+        assert _script(stage["cmd"]) == REPO / "stages" / "model.py", name
+        assert sorted(stage["deps"]) == sorted([
+            "reports/code/model.json", f"reports/plan/{name}.json", f"data/labels/{ds}/samples.parquet",
+            f"data/labels/{ds}/instances.parquet", f"data/split/{ds}/sample_splits.parquet",
+            f"data/scenarios/{ds}/scenarios.parquet", f"data/scenarios/{ds}/scenario_samples.parquet",
+            f"data/labels/{ds}/sensors.parquet", f"data/check/{ds}.json", f"models/base/{ds}"]), name
+        assert sorted(stage["params"]) == sorted([f"models.{name}", "predict", "evaluate"]), name
+        assert sorted(stage["outs"]) == sorted([
+            f"models/{name}", f"plots/train/{name}.json", f"plots/val/{name}.json", f"predictions/{name}",
+            f"bootstrap/{name}.parquet", f"plots/pr/{name}", f"metrics/{name}.json"]), name
+    assert not (REPO / "stages" / "train.py").exists() and not (REPO / "stages" / "evaluate.py").exists()
+
+
 def test_every_model_trains_after_its_datasets_base():
-    """``train@<model>`` depends on ``models/base/<dataset>`` (written by ``base@<dataset>``, which
+    """``model@<model>`` depends on ``models/base/<dataset>`` (written by ``base@<dataset>``, which
     reads its plan from ``check``) and on the ``base`` parameters (through its plan file); no
     other stage writes there."""
     import networkx as nx
@@ -216,15 +242,15 @@ def test_every_model_trains_after_its_datasets_base():
         assert base["outs"] == [f"models/base/{dataset}"] and f"reports/plan/base/{dataset}.json" in base["deps"]
         assert "base" in base["params"] and "train" in base["params"] and "model" in base["params"]
     for name, spec in params["models"].items():
-        train = stages()[f"train@{name}"]
-        # the base parameters reach train@ through its plan file (its "base" entry), which check writes
+        train = stages()[f"model@{name}"]
+        # the base parameters reach model@ through its plan file (its "base" entry), which check writes
         assert f"models/base/{spec['dataset']}" in train["deps"] and f"reports/plan/{name}.json" in train["deps"], name
     assert "base" in stages()["check"]["params"]
     repo = Repo(str(REPO))
     by_name = {s.addressing: s for s in repo.index.graph.nodes}
-    assert nx.has_path(repo.index.graph, by_name["train@m3tr_generalist"], by_name["base@av2"])
+    assert nx.has_path(repo.index.graph, by_name["model@m3tr_generalist"], by_name["base@av2"])
     assert nx.has_path(repo.index.graph, by_name["base@av2"], by_name["check"])
-    assert not nx.has_path(repo.index.graph, by_name["train@m3tr_generalist"], by_name["base@nuscenes"])
+    assert not nx.has_path(repo.index.graph, by_name["model@m3tr_generalist"], by_name["base@nuscenes"])
     repo.close()
 
 
@@ -257,7 +283,7 @@ def plots_repo(tmp_path) -> Path:
     subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
     subprocess.run([str(BIN / "dvc"), "init", "-q"], cwd=tmp_path, check=True, env=env)
     shutil.copy(REPO / ".dvc" / "config", tmp_path / ".dvc" / "config")
-    # what evaluate@maptrv2 and train@maptrv2 write (pr_curve_rows, training_curves)
+    # what model@maptrv2 writes (pr_curve_rows, training_curves)
     rows = [{"recall": r / 100, "divider_dashed": 1 - r / 100, "divider_solid": 0.5, "boundary": None,
              "centerline": 0.2, "ped_crossing": 0.1} for r in range(101)]
     (tmp_path / "plots" / "pr" / "maptrv2").mkdir(parents=True)

@@ -28,7 +28,7 @@ def _line(y: float, x0: float = 0.0, x1: float = 10.0, n: int = 5) -> list:
 
 def _tiny_study(root: Path) -> dict[str, Path]:
     """Ground truth, predictions of two scenarios and their scenario cache, as an
-    ``evaluate@`` stage reads them (``data/``, ``predictions/m/``, ``models/m/``)."""
+    ``model@`` stage's evaluation reads them (``data/``, ``predictions/m/``, ``models/m/``)."""
     data = root / "data"
     gt_rows = [("v1", 0, "boundary", _line(0.0)), ("v1", 1, "divider_solid", _line(8.0)),
                ("v2", 0, "boundary", _line(-4.0)), ("t1", 0, "boundary", _line(0.0))]
@@ -117,7 +117,7 @@ print(json.dumps({{"ok": True}}))
 
 
 def test_the_evaluation_never_imports_torch(tmp_path):
-    """The scoring half of ``evaluate@<model>`` (``evaluate_model_with_replicates``, with the
+    """The scoring of ``model@<model>`` (``evaluate_model_with_replicates``, with the
     training config it reads) runs without torch; only its prediction half needs it."""
     _tiny_study(tmp_path)
     from m3tr.study import check_study, write_plan

@@ -51,7 +51,7 @@ def test_queue_scales_every_claim_model_and_the_base(tmp_path, capsys):
     assert "++models.av2_maptrv2.train.max_steps_per_epoch=200" in cmds[1]
     assert "++models.av2_m3tr_generalist.train.max_steps_per_epoch=300" in cmds[1]
     assert cmds[2][6:8] == ["-S", "base.train.max_steps_per_epoch=1000"] and cmds[2].count("-S") == 1
-    assert all(c[-11:] == [f"evaluate@{n}" for n in claim] for c in cmds)  # nothing else runs
+    assert all(c[-11:] == [f"model@{n}" for n in claim] for c in cmds)  # nothing else runs
 
 
 @pytest.mark.parametrize("edit, message", [

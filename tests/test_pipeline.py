@@ -36,7 +36,7 @@ TIMINGS: dict[str, float] = {}
 #: Every command of this module runs with MARKER in its environment: none may leave a process behind.
 MARKED_ENV, MARKER = marked_env()
 #: The test runs the study of one dataset: the nuScenes-style one needs 6 models (the AV2-style
-#: tables 13), which keeps the 12 train/evaluate processes within a few minutes.
+#: tables 13), which keeps the 6 model@ processes within a few minutes.
 STUDY_DATASET = "nuscenes"
 
 
@@ -160,7 +160,7 @@ def test_one_method_parameter_reruns_only_its_stages(repo: Path):
     entry.setdefault("train", {})["lr"] = lr * 0.5
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     changed = set(json.loads(dvc("status", "--json", cwd=repo).stdout or "{}"))
-    assert f"train@{name}" in changed
+    assert f"model@{name}" in changed
     assert not {s for s in changed if "@" in s and not s.endswith(f"@{name}")}, changed
     start = time.perf_counter()
     proc = dvc("repro", cwd=repo)
@@ -168,7 +168,7 @@ def test_one_method_parameter_reruns_only_its_stages(repo: Path):
     ran = ran_stages(proc.stdout)
     # `check` validates the models section in a second and re-runs with it, and so does the data
     # check of the model's dataset (it reads the study plan); their outputs the model reads are unchanged
-    assert ran - {"check", f"check_data@{STUDY_DATASET}"} == {f"train@{name}", f"evaluate@{name}", "tables"}, ran
+    assert ran - {"check", f"check_data@{STUDY_DATASET}"} == {f"model@{name}", "tables"}, ran
     assert json.loads(dvc("status", "--json", cwd=repo).stdout or "{}") == {}
     sh(["git", "commit", "-qam", f"{name}: half learning rate"], repo)
 

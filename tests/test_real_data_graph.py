@@ -50,15 +50,15 @@ def study(tmp_path_factory, real_av2_log) -> tuple[Path, Path]:
     (clone / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     sh(["git", "add", "-A"], clone)
     sh(["git", "commit", "-qm", "AV2-only study on a real-layout root"], clone)
-    proc = dvc("repro", "train@maptrv2", cwd=clone, timeout=1200)
-    assert {"convert_labels@av2", "check_data@av2", "base@av2", "train@maptrv2"} <= ran_stages(proc.stdout)
+    proc = dvc("repro", "model@maptrv2", cwd=clone, timeout=1200)
+    assert {"convert_labels@av2", "check_data@av2", "base@av2", "model@maptrv2"} <= ran_stages(proc.stdout)
     return clone, data_root
 
 
 def test_the_graph_has_no_synthetic_and_no_other_dataset_stage(study):
     clone, _ = study
     stages = dvc("stage", "list", "--name-only", cwd=clone).stdout.split()
-    assert "convert_labels@av2" in stages and "train@maptrv2" in stages
+    assert "convert_labels@av2" in stages and "model@maptrv2" in stages
     assert not [s for s in stages if s.startswith("generate") or s.endswith("@nuscenes")], stages
     report = json.loads((clone / "data" / "check" / "av2.json").read_text())
     assert report["split_method"] == "original"
@@ -72,7 +72,7 @@ def test_a_changed_generate_seed_leaves_the_training_up_to_date(study):
     params = yaml.safe_load((clone / "params.yaml").read_text())
     params["generate"]["seed"] = 12345
     (clone / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    status = json.loads(dvc("status", "train@maptrv2", "--with-deps", "--json", cwd=clone).stdout or "{}")
+    status = json.loads(dvc("status", "model@maptrv2", "--with-deps", "--json", cwd=clone).stdout or "{}")
     assert status == {}, status
 
 
@@ -83,7 +83,7 @@ def test_a_changed_sweep_retrains(study):
     x = table["x"].to_numpy()
     table = table.set_column(table.schema.get_field_index("x"), "x", pa.array((x + 0.5).astype(x.dtype)))
     feather.write_feather(table, sweep)
-    status = json.loads(dvc("status", "train@maptrv2", "--with-deps", "--json", cwd=clone).stdout or "{}")
+    status = json.loads(dvc("status", "model@maptrv2", "--with-deps", "--json", cwd=clone).stdout or "{}")
     assert "convert_labels@av2" in status, status
-    ran = ran_stages(dvc("repro", "train@maptrv2", cwd=clone, timeout=1200).stdout)
-    assert {"convert_labels@av2", "base@av2", "train@maptrv2"} <= ran, ran
+    ran = ran_stages(dvc("repro", "model@maptrv2", cwd=clone, timeout=1200).stdout)
+    assert {"convert_labels@av2", "base@av2", "model@maptrv2"} <= ran, ran

@@ -794,7 +794,7 @@ def test_missing_bootstrap_replicates_name_the_file_and_the_stage(tmp_path):
     paths = ReportPaths(metrics=tmp_path / "metrics", bootstrap=tmp_path / "bootstrap")
     assert load_replicates(paths, {"m": {"bootstrap": None}}) == {}  # no draws: nothing to read
     with pytest.raises(MissingFileError, match=r"bootstrap/m.parquet: bootstrap replicates of model 'm' not found, "
-                                              r"but .*metrics/m.json names bootstrap draws \(run evaluate@m\)"):
+                                              r"but .*metrics/m.json names bootstrap draws \(run dvc repro model@m\)"):
         load_replicates(paths, {"m": {"bootstrap": {"digest": "d", "ci_level": 0.95}}})
 
 

@@ -347,7 +347,7 @@ def test_tied_validations_keep_the_latest_epoch_as_best(world, tmp_path, monkeyp
 
 
 def test_resume_fingerprint_covers_what_the_training_reads(world):
-    """Every parameter of train@<model> that changes the weights changes the fingerprint
+    """Every parameter of model@<model>'s training that changes the weights changes the fingerprint
     (the camera losses' and the budget's keys included); the evaluated split, the bootstrap
     settings and the neutral train keys do not."""
     import yaml
@@ -385,13 +385,13 @@ def test_resume_fingerprint_covers_what_the_training_reads(world):
     }
     for key, edit in unchanged.items():
         assert fp(edit) == base, key
-    # the evaluate keys in the fingerprint reach train@ through its plan file: check, which writes
-    # it, declares them (and train@ declares no section the plan carries)
+    # the evaluate keys in the fingerprint reach model@ through its plan file: check, which writes
+    # it, declares them (and model@ declares no section the plan carries but the evaluation's evaluate:)
     graph = yaml.safe_load((REPO / "dvc.yaml").read_text())["stages"]
     check_params = {p for p in graph["check"]["params"] if isinstance(p, str)}
     assert {f"evaluate.{k}" for k in VALIDATION_EVALUATE_KEYS} <= check_params
     assert {"model", "train", "base"} <= check_params
-    assert graph["train"]["do"]["params"] == ["models.${key}"]
+    assert graph["model"]["do"]["params"] == ["models.${key}", "predict", "evaluate"]
 
 
 def test_ddp_two_gloo_processes_match_single_process(world, tmp_path):
@@ -555,8 +555,8 @@ def test_deterministic_mode_is_set_without_importing_inductor():
 
 
 def test_each_plan_file_carries_its_models_training_and_a_stale_one_is_refused(tmp_path):
-    """``check`` writes each model's training identity into its plan file, which train@ depends
-    on instead of the model:/train:/base:/evaluate: sections: a change of one model's training
+    """``check`` writes each model's training identity into its plan file, which model@ depends
+    on for its training instead of the model:/train:/base: sections: a change of one model's training
     changes its plan file only, a neutral train key changes none, and a plan written for other
     parameters is refused naming the file."""
     import yaml
