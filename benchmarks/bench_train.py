@@ -11,7 +11,7 @@
    (what the step costs on an idle machine with one thread; with more threads it also
    counts their spinning), and where the fast step spends its time (forward / losses
    with matching / backward / clipping + optimizer).
-2. **The training stage's loop** (``pipeline.train_model`` as ``stages/train.py`` runs it,
+2. **The training stage's loop** (``pipeline.train_model`` as ``stages/model.py`` runs it,
    validation off): samples/s of one process and of 2 DDP processes (gloo; the ratio is
    the DDP scaling on this machine) and prediction samples/s. ``--ab-only`` skips it.
 

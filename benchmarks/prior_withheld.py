@@ -7,7 +7,7 @@
 Each model of ``--models`` (trained by the study, ``models/<model>/best.pt``) predicts the
 study's evaluation split under ``no_prior`` (no prior query carries an element) and under its
 own scenarios, into a temporary folder (the study's predictions are not touched); the
-predictions are scored as ``evaluate@`` scores them (``evaluate:`` of ``params.yaml``, the
+predictions are scored as ``model@`` scores them (``evaluate:`` of ``params.yaml``, the
 same bootstrap draws). Printed in Markdown, per model: its mAP^C under ``no_prior`` against
 the baseline's (``bootstrap/<baseline>.parquet``, the study's replicates: the same samples,
 the same draws, so the difference is paired) and its own scenario's mAP^C against the
