@@ -11,7 +11,7 @@ predictions are scored as ``model@`` scores them (``evaluate:`` of ``params.yaml
 same bootstrap draws). Printed in Markdown, per model: its mAP^C under ``no_prior`` against
 the baseline's (``bootstrap/<baseline>.parquet``, the study's replicates: the same samples,
 the same draws, so the difference is paired) and its own scenario's mAP^C against the
-baseline on the same masked subset; percent, 95 % intervals.
+baseline on the same masked subset; percent, 95 % intervals; then the per-class differences.
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ def main() -> None:
     base_metrics = json.loads((args.metrics / f"{args.baseline}.json").read_text())["scenarios"]
     print(f"| model | scenario | model mAP^C | {args.baseline} mAP^C | Δ (model − baseline) |")
     print("|---|---|---|---|---|")
+    per_class: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.models:
             data = copy.deepcopy(params.data)
@@ -77,6 +78,13 @@ def main() -> None:
                 print(f"| {name} | {scenario} | {percent_interval(value, None if not ci else (ci['lo'], ci['hi']))} | "
                       f"{percent_interval(b, None if not b_ci else (b_ci['lo'], b_ci['hi']))} | "
                       f"{percent_interval(value - b, d_ci, signed=True)} |")
+                per_class.append(f"{name}, {scenario} (AP^C, model − baseline): " + ", ".join(
+                    f"{c} {100 * (v - base_metrics[scenario]['AP_C'][c]):+.1f}"
+                    for c, v in metrics["scenarios"][scenario]["AP_C"].items()
+                    if v is not None and base_metrics[scenario]["AP_C"].get(c) is not None))
+    print()
+    for line in per_class:
+        print(line)
 
 
 if __name__ == "__main__":

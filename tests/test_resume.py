@@ -99,7 +99,12 @@ def test_killed_repro_resumes_and_ends_with_the_uninterrupted_weights(repo: Path
     other = _output(dvc("repro", f"model@{MODEL}", cwd=repo))
     assert _resumed_step(other) is None, other[-3000:]
     assert "interrupted training(s) of other parameters or data kept" in other
-    assert [d.name for d in work.iterdir()] == killed
+    # the killed state stays; the other parameters' finished training is kept beside it
+    kept = sorted(d.name for d in work.iterdir())
+    assert len(kept) == 2 and killed[0] in kept, kept
+    (other_fp,) = [name for name in kept if name != killed[0]]
+    assert (work / other_fp / "finished.json").is_file()
+    assert not (work / killed[0] / "finished.json").exists()
 
     # the same parameters as the killed run: it resumes from its last checkpoint
     sh(["git", "checkout", "params.yaml"], repo)
@@ -108,7 +113,8 @@ def test_killed_repro_resumes_and_ends_with_the_uninterrupted_weights(repo: Path
     assert step is not None and 3 <= step < 8, resumed[-3000:]
     assert "8 steps" in resumed
     after_kill = _weights(repo)
-    # finished: the resume state keeps the finished training (and only it)
+    # finished: the resumed folder keeps the finished training, and only the latest finished
+    # training is kept (the other parameters' one is removed)
     assert [d.name for d in work.iterdir()] == killed and (work / killed[0] / "finished.json").is_file()
 
     # an uninterrupted run of the same stage ends with the same weights, bit for bit (the kept
