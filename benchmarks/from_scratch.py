@@ -103,13 +103,12 @@ def main() -> None:
         print(f"| {args.model} | {scenario} | {percent_interval(m['mAP_C'], None if not m_ci else (m_ci['lo'], m_ci['hi']))} | "
               f"{percent_interval(b['mAP_C'], None if not b_ci else (b_ci['lo'], b_ci['hi']))} | "
               f"{percent_interval(m['mAP_C'] - b['mAP_C'], d_ci, signed=True)} |")
-    for scenario in own:
-        print(f"\nper class, {scenario} (AP^C, model − baseline):",
-              ", ".join(f"{c} {100 * (m_metrics['scenarios'][scenario]['AP_C'][c] - b_metrics['scenarios'][scenario]['AP_C'][c]):+.1f}"
-                        for c in m_metrics["scenarios"][scenario]["AP_C"]
-                        if m_metrics["scenarios"][scenario]["AP_C"][c] is not None
-                        and b_metrics["scenarios"][scenario]["AP_C"][c] is not None))
-
+    print()
+    for scenario in scenarios:
+        mine_c, base_c = m_metrics["scenarios"][scenario]["AP_C"], b_metrics["scenarios"][scenario]["AP_C"]
+        diffs = [f"{c} {100 * (v - base_c[c]):+.1f}" for c, v in mine_c.items()
+                 if v is not None and base_c.get(c) is not None]
+        print(f"per class, {scenario} (AP^C, model − baseline):", ", ".join(diffs))
 
 if __name__ == "__main__":
     main()

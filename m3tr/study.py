@@ -4,8 +4,9 @@ The study's definition in ``params.yaml`` is read here, once, for every stage an
 
 * ``datasets:`` (:class:`DatasetSpec`): every dataset of the study, its layout (``kind``),
   root and whether it is synthetic;
-* ``models:`` (:class:`ModelSpec`): a model name (the ``model@<name>`` DVC stage) -> which method (a preset of the ``model:`` section), which
-  training regime, which scenarios and which dataset. Method presets are small override dicts
+* ``models:`` (:class:`ModelSpec`): a model name (the ``model@<name>`` DVC stage) -> which
+  method (a preset of the ``model:`` section), which training regime, which scenarios and
+  which dataset. Method presets are small override dicts
   of the ``model:`` section (:data:`METHOD_PRESETS`), never copies of it; a model entry can add
   its own overrides of the ``model:`` and ``train:`` sections, e.g.::
 

@@ -151,7 +151,7 @@ def _ci_level(repo: Path) -> float:
 
 def test_an_evaluation_parameter_alone_scores_again_without_training(repo: Path):
     sh(["git", "checkout", "params.yaml"], repo)
-    first = _output(dvc("repro", f"model@{MODEL}", cwd=repo))  # trained (or up to date after the test above)
+    dvc("repro", f"model@{MODEL}", cwd=repo)  # trained (or up to date after the test above)
     kept = _kept(repo)
     mtime = (kept / "checkpoint.pt").stat().st_mtime_ns
     weights = _weights(repo)
