@@ -14,7 +14,10 @@ split and is scored as ``model@`` scores it (``evaluate:`` of ``params.yaml``, t
 bootstrap draws, so the difference is paired), in ``--work`` (a temporary folder by
 default; the study's models, predictions and checkpoints are not touched). Printed in
 Markdown: per scenario of the expert (and ``no_prior``) the expert's mAP^C, the baseline's on
-the same masked elements and the paired difference; percent, 95 % intervals.
+the same masked elements and the paired difference, then claim 1 in the paper's form (the
+expert under its scenario against the baseline under ``no_prior``) and the per-class
+differences; percent, 95 % intervals. With ``--work`` kept, a second run restores the two
+finished trainings (their fingerprints) and only predicts and scores.
 """
 
 from __future__ import annotations
@@ -41,6 +44,11 @@ def _replicates(table) -> dict[tuple[str, str], np.ndarray]:
         out.setdefault((row["scenario"], row["metric"]), []).append(
             (row["replicate"], np.nan if row["value"] is None else row["value"]))
     return {k: np.array([v for _, v in sorted(rows)]) for k, rows in out.items()}
+
+
+def _ci(entry: dict) -> tuple[float, float] | None:
+    ci = entry.get("mAP_C_ci")
+    return None if not ci else (ci["lo"], ci["hi"])
 
 
 def scratch_params(params: Params, names: list[str], steps: int, epochs: int, warmup: int,
@@ -98,17 +106,23 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for scenario in scenarios:
         m, b = m_metrics["scenarios"][scenario], b_metrics["scenarios"][scenario]
-        m_ci, b_ci = m.get("mAP_C_ci"), b.get("mAP_C_ci")
         d_ci = interval(mine[(scenario, "mAP_C")] - base[(scenario, "mAP_C")], cfg.ci_level)
-        print(f"| {args.model} | {scenario} | {percent_interval(m['mAP_C'], None if not m_ci else (m_ci['lo'], m_ci['hi']))} | "
-              f"{percent_interval(b['mAP_C'], None if not b_ci else (b_ci['lo'], b_ci['hi']))} | "
-              f"{percent_interval(m['mAP_C'] - b['mAP_C'], d_ci, signed=True)} |")
+        print(f"| {args.model} | {scenario} | {percent_interval(m['mAP_C'], _ci(m))} | "
+              f"{percent_interval(b['mAP_C'], _ci(b))} | {percent_interval(m['mAP_C'] - b['mAP_C'], d_ci, signed=True)} |")
+    b_np = b_metrics["scenarios"]["no_prior"]
+    for scenario in own:  # claim 1 in the paper's form: the expert under its scenario, the baseline under no_prior
+        m = m_metrics["scenarios"][scenario]
+        d_ci = interval(mine[(scenario, "mAP_C")] - base[("no_prior", "mAP_C")], cfg.ci_level)
+        print(f"| {args.model} under {scenario}, {args.baseline} under no_prior (claim 1) | {scenario} | "
+              f"{percent_interval(m['mAP_C'], _ci(m))} | {percent_interval(b_np['mAP_C'], _ci(b_np))} | "
+              f"{percent_interval(m['mAP_C'] - b_np['mAP_C'], d_ci, signed=True)} |")
     print()
     for scenario in scenarios:
         mine_c, base_c = m_metrics["scenarios"][scenario]["AP_C"], b_metrics["scenarios"][scenario]["AP_C"]
         diffs = [f"{c} {100 * (v - base_c[c]):+.1f}" for c, v in mine_c.items()
                  if v is not None and base_c.get(c) is not None]
         print(f"per class, {scenario} (AP^C, model − baseline):", ", ".join(diffs))
+
 
 if __name__ == "__main__":
     main()

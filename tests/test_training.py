@@ -239,8 +239,10 @@ def test_killed_training_resumes_to_the_same_weights(world, tmp_path, monkeypatc
     assert out["step_losses"] == ref["step_losses"][8:]
     _assert_same_weights(_weights(tmp_path / "ref" / name / "checkpoint.pt"), _weights(tmp_path / "run" / name / "checkpoint.pt"))
     _assert_same_weights(_weights(tmp_path / "ref" / name / "best.pt"), _weights(tmp_path / "run" / name / "best.pt"))
-    # finished: the resume state holds the finished training, marked as such
+    # finished: the resume state holds the finished training, marked as such, and nothing else
     assert (work[0] / pipeline.FINISHED).is_file() and out["restored_from"] is None
+    names = {f.name for f in work[0].iterdir()}
+    assert pipeline.FINISHED in names and names <= {pipeline.FINISHED, *pipeline.KEPT_FILES}, names
     # a finished training with the same parameters and data does not train again
     again = pipeline.train_model(name, Params(params), root / "data", tmp_path / "run", track=False)
     assert again["step_losses"] == [] and again["global_step"] == 12 and again["restored_from"] == str(work[0])
@@ -616,3 +618,16 @@ def test_each_plan_file_carries_its_models_training_and_a_stale_one_is_refused(t
     validation["evaluate"]["thresholds_m"] = [1.0]
     changed = plans(validation, tmp_path / "d")
     assert all(changed[k] != before[k] for k in before if k != "base")
+
+
+def test_linking_a_file_onto_a_link_of_itself_leaves_no_temporary_name(tmp_path):
+    src = tmp_path / "a" / "best.pt"
+    src.parent.mkdir()
+    src.write_bytes(b"weights")
+    dst = tmp_path / "b" / "best.pt"
+    dst.parent.mkdir()
+    pipeline._link_or_copy(src, dst)
+    pipeline._link_or_copy(dst, src)  # back onto the same file: a rename between two links would be a no-op
+    assert sorted(f.name for f in src.parent.iterdir()) == ["best.pt"]
+    assert sorted(f.name for f in dst.parent.iterdir()) == ["best.pt"]
+    assert src.read_bytes() == dst.read_bytes() == b"weights"

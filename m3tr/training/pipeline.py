@@ -350,7 +350,11 @@ def _seed_from_outputs(out_dir: Path, work_dir: Path, fp: str) -> None:
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
-    """``dst`` with the content of ``src`` (a hard link where the file system allows)."""
+    """``dst`` with the content of ``src`` (a hard link where the file system allows); nothing
+    to do when ``dst`` already is ``src`` (a rename onto another link of the same file would
+    leave the temporary name behind)."""
+    if dst.exists() and os.path.samefile(src, dst):
+        return
     tmp = dst.with_name(f".{dst.name}.tmp")
     if tmp.exists():
         tmp.unlink()
