@@ -16,8 +16,8 @@ default; the study's models, predictions and checkpoints are not touched). Print
 Markdown: per scenario of the expert (and ``no_prior``) the expert's mAP^C, the baseline's on
 the same masked elements and the paired difference, then claim 1 in the paper's form (the
 expert under its scenario against the baseline under ``no_prior``) and the per-class
-differences; percent, 95 % intervals. With ``--work`` kept, a second run restores the two
-finished trainings (their fingerprints) and only predicts and scores.
+differences; percent, 95 % intervals. With ``--work`` kept, ``--score-only`` scores that run's
+predictions again (e.g. after a change of ``evaluate:``) without training or predicting.
 """
 
 from __future__ import annotations
@@ -80,7 +80,11 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=100)
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--work", type=Path, default=None, help="where the two trainings go (default: a temporary folder)")
+    parser.add_argument("--score-only", action="store_true",
+                        help="score the predictions already in --work (a finished run's), without training or predicting")
     args = parser.parse_args()
+    if args.score_only and (args.work is None or not (args.work / "predictions").is_dir()):
+        raise SystemExit(f"--score-only needs --work with the predictions of a finished run (no {args.work}/predictions)")
     params = Params.load(args.params)
     cfg = params.section(EvaluateConfig, "evaluate")
     own = list(params.data["models"].get(args.model, {}).get("scenarios") or [])
@@ -91,10 +95,11 @@ def main() -> None:
         models, predictions = work / "models", work / "predictions"
         results = {}
         for name in (args.baseline, args.model):
-            t0 = time.perf_counter()
-            train_model(name, run_params, args.data, models, track=False, checkpoints_root_dir=work / "checkpoints")
-            t1 = time.perf_counter()
-            predict_model(name, run_params, args.data, models, predictions)
+            t0 = t1 = time.perf_counter()
+            if not args.score_only:
+                train_model(name, run_params, args.data, models, track=False, checkpoints_root_dir=work / "checkpoints")
+                t1 = time.perf_counter()
+                predict_model(name, run_params, args.data, models, predictions)
             results[name] = evaluate_model_with_replicates(name, args.dataset, cfg, args.data, predictions, models)
             print(f"{name}: {args.steps} steps from scratch, trained in {(t1 - t0) / 60:.1f} min, "
                   f"predicted and scored in {(time.perf_counter() - t1) / 60:.1f} min", flush=True)
