@@ -28,22 +28,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from m3tr.config import Params
-from m3tr.evaluation.bootstrap import interval
+from m3tr.evaluation.bootstrap import interval, replicates_by_key
 from m3tr.evaluation.config import EvaluateConfig
 from m3tr.evaluation.pipeline import evaluate_model_with_replicates
 from m3tr.formatting import percent_interval
 from m3tr.training.pipeline import predict_model, train_model
-
-
-def _replicates(table) -> dict[tuple[str, str], np.ndarray]:
-    out: dict[tuple[str, str], list] = {}
-    for row in table.to_pylist():
-        out.setdefault((row["scenario"], row["metric"]), []).append(
-            (row["replicate"], np.nan if row["value"] is None else row["value"]))
-    return {k: np.array([v for _, v in sorted(rows)]) for k, rows in out.items()}
 
 
 def _ci(entry: dict) -> tuple[float, float] | None:
@@ -104,7 +94,7 @@ def main() -> None:
             print(f"{name}: {args.steps} steps from scratch, trained in {(t1 - t0) / 60:.1f} min, "
                   f"predicted and scored in {(time.perf_counter() - t1) / 60:.1f} min", flush=True)
     (m_metrics, m_reps), (b_metrics, b_reps) = results[args.model], results[args.baseline]
-    mine, base = _replicates(m_reps), _replicates(b_reps)
+    mine, base = replicates_by_key(m_reps), replicates_by_key(b_reps)
     print()
     print(f"| model ({args.steps} steps from scratch) | scenario | model mAP^C | {args.baseline} mAP^C | "
           f"Δ (model − baseline) |")

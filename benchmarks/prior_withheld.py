@@ -22,22 +22,12 @@ import json
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from m3tr.config import Params
-from m3tr.evaluation.bootstrap import interval, read_replicates
+from m3tr.evaluation.bootstrap import interval, read_replicates, replicates_by_key
 from m3tr.evaluation.config import EvaluateConfig
 from m3tr.evaluation.pipeline import evaluate_model_with_replicates
 from m3tr.formatting import percent_interval
 from m3tr.training.pipeline import predict_model
-
-
-def _replicates(table) -> dict[tuple[str, str], np.ndarray]:
-    out: dict[tuple[str, str], list] = {}
-    for row in table.to_pylist():
-        out.setdefault((row["scenario"], row["metric"]), []).append(
-            (row["replicate"], np.nan if row["value"] is None else row["value"]))
-    return {k: np.array([v for _, v in sorted(rows)]) for k, rows in out.items()}
 
 
 def main() -> None:
@@ -67,7 +57,7 @@ def main() -> None:
             run_params = Params(data, params.where)
             predict_model(name, run_params, args.data, args.models_root, tmp)
             metrics, reps = evaluate_model_with_replicates(name, args.dataset, cfg, args.data, tmp, args.models_root)
-            mine = _replicates(reps)
+            mine = replicates_by_key(reps)
             for scenario in ["no_prior", *own]:
                 value = metrics["scenarios"][scenario]["mAP_C"]
                 ci = metrics["scenarios"][scenario].get("mAP_C_ci")

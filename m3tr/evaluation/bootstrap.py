@@ -40,13 +40,16 @@ import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from m3tr.errors import ConfigError
 from m3tr.evaluation.jit import lazy_njit
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 from m3tr.schema import read_table
 
 #: Precision denominator guard, as :func:`m3tr.evaluation.ap.precision_recall`.
@@ -259,7 +262,12 @@ def read_replicates(path: str | Path) -> dict[tuple[str, str], np.ndarray]:
     Raises:
         FileNotFoundError: ``path`` does not exist.
     """
-    table = read_table(path, "bootstrap")
+    return replicates_by_key(read_table(path, "bootstrap"))
+
+
+def replicates_by_key(table: pa.Table) -> dict[tuple[str, str], np.ndarray]:
+    """A ``bootstrap`` table (e.g. the replicates ``evaluate_model_with_replicates`` returns)
+    as ``{(scenario, metric): (B,) values}`` (NaN for null)."""
     out: dict[tuple[str, str], np.ndarray] = {}
     scen = table.column("scenario").to_pylist()
     metric = table.column("metric").to_pylist()
